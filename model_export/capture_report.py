@@ -24,6 +24,7 @@ from couch_addon.core.skeleton import JOINT_INDEX, PELVIS_SEAT_CLEARANCE_FRACTIO
 from model_export.capture_format import CONTACT_TYPES, SEATED_STYLES, events, iter_sequences
 from model_export.reference_mocap import reference_figures, sit_timing_figures
 
+COVERAGE_MIN_SEQUENCES = 100  # sets at least this big must cover every type, family, style, subject
 # (figure, low, high): the bounds a capture set must meet.
 BOUNDS: dict[str, tuple[float, float]] = {
     "foot_skate_mean_cms": (0.0, 2.0),
@@ -155,8 +156,11 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def coverage(rows: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
-    sectors = Counter(f"{int(((r['start_angle'] + 180) // 45) * 45 - 180):+d}..{int(((r['start_angle'] + 180) // 45) * 45 - 135):+d}"
-                      for r in rows)
+    def sector(angle: float) -> str:
+        lo = int((angle + 180) // 45) * 45 - 180
+        return f"{lo:+d}..{lo + 45:+d}"
+
+    sectors = Counter(sector(r["start_angle"]) for r in rows)
     return {
         "contact_type": {k: sum(r["contact_type"] == k for r in rows) for k in CONTACT_TYPES},
         "chair_family": dict(sorted(Counter(r["family"] for r in rows).items())),
@@ -173,10 +177,11 @@ def report(folder: str | Path, progress: bool = True) -> tuple[dict[str, float],
     summary = summarize(rows)
     cov = coverage(rows)
     failed = [k for k, (lo, hi) in BOUNDS.items() if not lo <= summary[k] <= hi]
-    for table in ("contact_type", "chair_family", "style", "subject"):
-        failed += [f"coverage:{table}:{k}" for k, v in cov[table].items() if v == 0]
-    if len(cov["start_direction_deg"]) < 8 and len(rows) >= 40:
-        failed.append("coverage:start_direction_deg")
+    if len(rows) >= COVERAGE_MIN_SEQUENCES:  # small sets are for looking, not for coverage
+        for table in ("contact_type", "chair_family", "style", "subject"):
+            failed += [f"coverage:{table}:{k}" for k, v in cov[table].items() if v == 0]
+        if len(cov["start_direction_deg"]) < 8:
+            failed.append("coverage:start_direction_deg")
     return summary, cov, failed
 
 

@@ -100,7 +100,7 @@ def solve(body: Body, c: Controls) -> tuple[np.ndarray, np.ndarray]:
     local = trunk_locals(c)
     glob_r, glob_p = forward_kinematics(local, c.pelvis_pos, off)
 
-    for side, (hip, knee, ankle, foot) in enumerate(LEGS):
+    for side, (hip, knee, ankle, _foot) in enumerate(LEGS):
         root = glob_p[:, J[hip]]
         target = c.ankle_target[:, side]
         mid, end, axis = two_bone_ik(root, target, np.linalg.norm(off[J[knee]]), np.linalg.norm(off[J[ankle]]),

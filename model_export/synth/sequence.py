@@ -276,9 +276,8 @@ def generate(index: int, seed: int) -> dict:
     if plan.stands_up:
         t_rise0 = t_int_end + 0.35
         t_stood = t_rise0 + rise_len
-        leave_start = t_stood + 0.2
     else:
-        t_rise0 = t_stood = leave_start = np.inf
+        t_rise0 = t_stood = np.inf
     n_main = int(np.ceil(((t_int_end if not plan.stands_up else t_stood + 0.2)) * FPS)) + 1
 
     # --- leaving: walk forward and off to a side
@@ -349,7 +348,8 @@ def generate(index: int, seed: int) -> dict:
     # --- sit / stand progress curves
     sit_h = ramp(t, t_sit0 + 0.15, t_drop0 + drop_len * 0.9) - ramp(t, t_rise0, t_rise0 + rise_len * 0.85)
     sit_v = ramp(t, t_drop0, t_seated) - ramp(t, t_rise0 + 0.1, t_stood)
-    lean_up = ramp(t, t_sit0, t_drop0 + 0.5 * drop_len) - ramp(t, t_drop0 + 0.5 * drop_len, t_seated + 0.6)
+    # The trunk leans forward as the hips start back and peaks early in the drop (as in the CMU take).
+    lean_up = ramp(t, t_sit0, t_drop0 + 0.3 * drop_len) - ramp(t, t_drop0 + 0.3 * drop_len, t_seated + 0.5)
     lean_stand = ramp(t, t_int_end, t_rise0 + 0.35 * rise_len) - ramp(t, t_rise0 + 0.35 * rise_len,
                                                                       t_stood + 0.3)
     seated_w = ramp(t, t_drop0 + 0.5 * drop_len, t_seated + 0.6) - ramp(t, t_int_end, t_rise0 + 0.3 * rise_len)
@@ -682,7 +682,8 @@ def _to_world(plan: Plan, body: Body, local: np.ndarray, joints: np.ndarray, act
         "joints": world_joints.astype(np.float32), "action": action.astype(np.float32),
         "phase": phase.astype(np.float32), "hand_phase": hand_phase.astype(np.float32),
         "contact_labels": labels.astype(np.uint8), "contact_points": contacts_w.astype(np.float32),
-        "contact_mask": mask, "contact_type": contact_type, "sit_target": (geo.pelvis @ rz.T + pose[:3]).astype(np.float32), "style": plan.style,
+        "contact_mask": mask, "contact_type": contact_type,
+        "sit_target": (geo.pelvis @ rz.T + pose[:3]).astype(np.float32), "style": plan.style,
         "stands_up": np.bool_(plan.stands_up), "event_names": np.array(names),
         "event_frames": np.array([ev[k] for k in names], dtype=np.int32),
         "seed": np.int64(seed), "start_xy_chair": plan.start_xy.astype(np.float32),

@@ -1,0 +1,6 @@
+#!/usr/bin/env bash
+# Set up, then run the main demo job (writes out/demo/: capture set, pictures, BVH, report).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+.venv/bin/python -m model_export.demo --out "${1:-out/demo}"
