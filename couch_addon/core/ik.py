@@ -31,17 +31,25 @@ def bone_rotation(rest_dir: np.ndarray, rest_axis: np.ndarray, cur_dir: np.ndarr
 
 
 def two_bone_ik(root: np.ndarray, target: np.ndarray, len_upper: float, len_lower: float,
-                pole: np.ndarray, reach: float = 0.999) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                pole: np.ndarray, reach: float = 0.999, soft: float | None = None,
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Place the middle joint of a two-bone chain so its end lands on `target`.
 
     root, target, pole: (..., 3); `pole` is the direction the middle joint should point to (the
     knee's forward, the elbow's outward-back). Targets out of reach are clamped to `reach` of the
-    full length. Returns (middle joint, end joint, hinge axis), each (..., 3).
+    full length. With `soft` (a share of the length, e.g. 0.9), targets beyond that share are
+    approached exponentially, so the limb eases towards straight instead of snapping straight.
+    Returns (middle joint, end joint, hinge axis), each (..., 3).
     """
     d = target - root
     dist = np.linalg.norm(d, axis=-1, keepdims=True)
     direction = d / np.maximum(dist, 1e-12)
-    dist = np.clip(dist, abs(len_upper - len_lower) + 1e-4, reach * (len_upper + len_lower))
+    longest = reach * (len_upper + len_lower)
+    if soft is not None:
+        d0 = soft * (len_upper + len_lower)
+        span = longest - d0
+        dist = np.where(dist > d0, d0 + span * (1 - np.exp(-(dist - d0) / span)), dist)
+    dist = np.clip(dist, abs(len_upper - len_lower) + 1e-4, longest)
     along = (len_upper**2 - len_lower**2 + dist**2) / (2 * dist)
     height = np.sqrt(np.maximum(len_upper**2 - along**2, 0.0))
     bend = _unit(pole - np.sum(pole * direction, -1, keepdims=True) * direction)

@@ -74,7 +74,7 @@ FOOT_JOINT_HEIGHT_FRACTION = 0.014
 
 # Seated, the pelvis joint rides this far (fraction of body height) above the sitting surface:
 # the hip joints are ~9 cm below the SMPL pelvis joint and the buttocks a few cm below the hips.
-PELVIS_SEAT_CLEARANCE_FRACTION = 0.075
+PELVIS_SEAT_CLEARANCE_FRACTION = 0.085
 
 # Body volumes as capsules between joints: (joint a, joint b, radius as a fraction of height).
 # Slightly slimmer than a real body so that resting contact does not count as penetration.

@@ -199,6 +199,19 @@ class Footsteps:
     last_land: int
 
 
+def at_final_step(target: np.ndarray, final_feet: np.ndarray) -> bool:
+    return bool(np.min(np.linalg.norm(final_feet - target, axis=-1)) < 1e-9)
+
+
+def _keep_apart(target: np.ndarray, other: np.ndarray, min_dist: float) -> np.ndarray:
+    """Move a landing spot away from the other (planted) foot if the two would overlap."""
+    d = target - other
+    dist = float(np.linalg.norm(d))
+    if dist >= min_dist or dist < 1e-9:
+        return target
+    return other + d / dist * min_dist
+
+
 def left_of(yaw: np.ndarray | float) -> np.ndarray:
     """The character's left on the ground for a yaw (+X when facing -Y)."""
     fwd = facing_direction(yaw)
@@ -209,13 +222,15 @@ def plan_footsteps(track: RootTrack, cadence: float, width: float, ball_forward:
                    clearance: float, final_feet: np.ndarray | None = None,
                    final_yaw: np.ndarray | None = None, first_foot: int = 0,
                    initial_feet: np.ndarray | None = None, initial_yaw: np.ndarray | None = None,
-                   ) -> Footsteps:
+                   ball_side: float = 0.0, min_separation: float = 0.11) -> Footsteps:
     """Alternate footsteps at the cadence while the root moves; the last two land on `final_feet`."""
     n = len(track.xy)
     step_t = 60.0 / cadence
     fwd_off = facing_direction(track.yaw) * ball_forward
     side = left_of(track.yaw)
-    stance = np.stack([track.xy + side * width / 2 + fwd_off, track.xy - side * width / 2 + fwd_off], 1)
+    # The ball of the foot sits `ball_side` outside the ankle, so the ankles end up `width` apart.
+    lateral = width / 2 + ball_side
+    stance = np.stack([track.xy + side * lateral + fwd_off, track.xy - side * lateral + fwd_off], 1)
     cur_xy = stance[0].copy() if initial_feet is None else np.asarray(initial_feet, float)
     cur_yaw = np.array([track.yaw[0]] * 2) if initial_yaw is None else np.asarray(initial_yaw, float)
     if final_feet is None:
@@ -266,7 +281,22 @@ def plan_footsteps(track: RootTrack, cadence: float, width: float, ball_forward:
         swing = (t > t_lift) & (t < t_land)
         u = (t[swing] - t_lift) / (t_land - t_lift)
         s = 10 * u**3 - 15 * u**4 + 6 * u**5  # minimum jerk
-        xy[swing, f_id] = start_xy + (target - start_xy) * s[:, None]
+        i_land = min(total - 1, int(round(t_land * FPS)))
+        other = xy[i_land, 1 - f_id]  # the other foot is planted all through this swing
+        if not at_final_step(target, final_feet):
+            target = _keep_apart(target, other, min_separation * 0.8)
+        path = start_xy + (target - start_xy) * s[:, None]
+        # Swing around the standing foot rather than through it (turns, backing up).
+        seg = target - start_xy
+        seg_len = max(float(np.linalg.norm(seg)), 1e-6)
+        along = float(np.clip(np.dot(other - start_xy, seg) / seg_len**2, 0, 1))
+        closest = start_xy + seg * along
+        gap = float(np.linalg.norm(other - closest))
+        if gap < min_separation:
+            away = closest - other
+            away = away / gap if gap > 1e-6 else np.array([-seg[1], seg[0]]) / seg_len
+            path = path + away * (min_separation - gap) * np.sin(np.pi * u)[:, None]
+        xy[swing, f_id] = path
         yaw[swing, f_id] = start_yaw + (tyaw - start_yaw) * s
         step_len = np.linalg.norm(target - start_xy)
         lift_h[swing, f_id] = clearance * min(1.0, 0.3 + step_len / 0.5) * np.sin(np.pi * u) ** 1.5

@@ -76,7 +76,7 @@ def trunk_locals(c: Controls) -> np.ndarray:
 def fk_arm_locals(c: Controls, side: int) -> tuple[np.ndarray, np.ndarray]:
     """Hanging, swinging arm: shoulder and elbow local rotations (T, 3, 3) each."""
     sign = 1.0 if side == 0 else -1.0
-    hang = rot_y(sign * np.radians(84.0))  # T-pose arm down to the side, a little abducted
+    hang = rot_y(sign * np.radians(87.0))  # T-pose arm down to the side, a little abducted
     shoulder = rot_x(-c.arm_swing[:, side]) @ hang
     elbow = rot_z(-sign * c.elbow_flex[:, side])
     return shoulder, elbow
@@ -124,7 +124,7 @@ def solve(body: Body, c: Controls) -> tuple[np.ndarray, np.ndarray]:
             for _ in range(2):  # second pass: keep the hand within 50 deg of the forearm
                 wrist_target = c.hand_target[:, side] - hand_dir * hand_len
                 mid, end, axis = two_bone_ik(root, wrist_target, np.linalg.norm(off[J[el]]),
-                                             np.linalg.norm(off[J[wr]]), c.elbow_pole[:, side])
+                                             np.linalg.norm(off[J[wr]]), c.elbow_pole[:, side], soft=0.93)
                 hand_dir = limit_angle(hand_dir, end - mid, np.radians(50.0))
             up, low = limb_rotations(root, mid, end, axis, off[J[el]], off[J[wr]], ELBOW_REST_AXIS[side])
             palm = bone_rotation(off[J[hand]], ELBOW_REST_AXIS[side], hand_dir, axis)

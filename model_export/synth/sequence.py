@@ -37,6 +37,8 @@ from model_export.synth.subjects import SUBJECTS, Subject
 
 J = JOINT_INDEX
 HELDOUT_FRACTION = 0.15
+ATTEMPTS = 5  # tries at leaning further towards unreachable seat contacts
+HOLD_REACH = 0.93  # a hand holds its contact only while it is within this share of the arm's length
 STAND_UP_RATE = 0.35
 
 
@@ -143,6 +145,7 @@ class SitGeometry:
     pelvis: np.ndarray        # seated pelvis position (3,)
     feet_ball: np.ndarray     # (2, 2) ball-of-foot ground positions, shared by stance and seat
     feet_yaw: np.ndarray      # (2,)
+    feet_pitch: np.ndarray    # (2,) heel raise when seated (short legs on a high seat sit on tiptoe)
     stand_xy: np.ndarray      # standing pelvis ground position before sitting
     seated_lean: float        # radians
 
@@ -169,28 +172,44 @@ def sit_geometry(body: Body, chair: Chair, spot_x: float, rng: np.random.Generat
 
     # Feet: shin near vertical under the knee, knee in front of the hip by what the thigh allows.
     ankle_h = body.rest_joints[J["L_Ankle"], 2]
-    feet, yaws = [], []
+    feet, yaws, pitches = [], [], []
     toe_out = np.radians(rng.uniform(4, 12))
     tilt = np.radians(rng.uniform(5, 15))
+    # The knee stays above the seat's front edge so the thigh rests on the seat, not through it;
+    # where the lower leg is too short for that, the shin goes vertical and the heels rise (at
+    # most 42 deg of plantar flexion), and only then does the knee come lower.
+    foot_off = off[J["L_Foot"]]
+    grid = np.radians(np.linspace(0, 42, 85))
+    drop = -(foot_off[1] * np.sin(grid) + foot_off[2] * np.cos(grid))  # ankle height above the ball
+    knee_want = chair.seat_top + 0.035 * h / 1.7
+    pitch = 0.0
+    if knee_want > ankle_h + shin * np.cos(tilt):
+        tilt = np.radians(rng.uniform(0, 4))
+        need = knee_want - shin * np.cos(tilt) - body.foot_joint_height
+        pitch = float(grid[np.argmin(np.abs(drop - need))])
+    knee_z = min(knee_want, body.foot_joint_height + drop[np.searchsorted(grid, pitch)] + shin * np.cos(tilt)) \
+        if pitch > 0 else ankle_h + shin * np.cos(tilt)
+    ankle_z = knee_z - shin * np.cos(tilt)
     for side, sign in ((0, 1.0), (1, -1.0)):
         hip = pelvis + off[J["L_Hip" if side == 0 else "R_Hip"]]
-        dz = hip[2] - (ankle_h + shin * np.cos(tilt))
+        dz = hip[2] - knee_z
         dh = np.sqrt(max(thigh**2 - dz**2, 0.0))
-        ankle = np.array([hip[0] + sign * 0.03, hip[1] - dh - shin * np.sin(tilt), ankle_h])
+        ankle = np.array([hip[0] + sign * 0.03, hip[1] - dh - shin * np.sin(tilt), ankle_z])
         for _ in range(12):  # move the foot forward until the calf clears the chair
-            knee_est = np.array([ankle[0], ankle[1] + shin * np.sin(tilt), ankle_h + shin])
+            knee_est = np.array([ankle[0], ankle[1] + shin * np.sin(tilt), knee_z])
             seg = knee_est[None] + (ankle - knee_est)[None] * np.linspace(0, 1, 6)[:, None]
             if chair.sdf(seg).min() > 0.032 * h:
                 break
             ankle[1] -= 0.03
         yaw = sign * toe_out
-        ball = ankle + rot_z(yaw) @ off[J["L_Foot" if side == 0 else "R_Foot"]]
+        ball = ankle + rot_z(yaw) @ rot_x(pitch) @ off[J["L_Foot" if side == 0 else "R_Foot"]]
         feet.append(ball[:2])
         yaws.append(yaw)
+        pitches.append(pitch)
     feet_a = np.array(feet)
     ankles_mid = feet_a.mean(0) - (rot_z(0.0) @ off[J["L_Foot"]])[:2] * np.array([0, 1])
     stand_xy = ankles_mid + np.array([0.0, 0.05])
-    return SitGeometry(pelvis, feet_a, np.array(yaws), stand_xy, np.radians(rng.uniform(2, 8)))
+    return SitGeometry(pelvis, feet_a, np.array(yaws), np.array(pitches), stand_xy, np.radians(rng.uniform(2, 8)))
 
 
 def contact_point(chair: Chair, side: int, kind: str, geo: SitGeometry, body: Body,
@@ -253,16 +272,21 @@ def generate(index: int, seed: int) -> dict:
     # --- approach: path to a point in front of the chair, then turn and back up to the stance.
     lo, hi = chair.bounds()[:, :2]
     grow = 0.32 * h / 1.7
-    approach = geo.stand_xy + np.array([0.0, -0.75])
-    path = plan_path(plan.start_xy, approach, lo - grow, hi + grow)
+    # Walk to a point clear of the chair in front of it, on towards it, then turn and step back.
+    approach_far = np.array([geo.stand_xy[0], min(lo[1] - grow - 0.2, geo.stand_xy[1] - 0.6)])
+    approach = geo.stand_xy + np.array([0.0, -0.5])
+    path = plan_path(plan.start_xy, approach_far, lo - grow, hi + grow)
+    if approach_far[1] < approach[1] - 0.05:
+        path = np.vstack([path, approach])
     turn_time = max(1.3, 3.2 * step_t)
     first_dir = path[1] - path[0]
     start_yaw = float(np.arctan2(first_dir[0], -first_dir[1])) + plan.start_yaw
     track = walk_track(path, subj.walk_speed * rng.uniform(0.93, 1.07), start_yaw, geo.stand_xy,
                        0.0, idle_before=rng.uniform(0.5, 1.2), turn_time=turn_time)
+    ball_side = abs(off[J["L_Foot"], 0])
     feet = plan_footsteps(track, subj.cadence, subj.step_width, ball_fwd, foot_clear,
                           final_feet=geo.feet_ball, final_yaw=geo.feet_yaw,
-                          first_foot=int(rng.integers(2)))
+                          first_foot=int(rng.integers(2)), ball_side=ball_side)
     t_sit0 = max(track.move_end, feet.last_land - int(0.15 * FPS)) / FPS + rng.uniform(0.05, 0.3)
 
     # --- sitting down timings (seconds)
@@ -289,10 +313,10 @@ def generate(index: int, seed: int) -> dict:
         p1 = p0 + np.array([0.0, -0.9])
         p2 = p1 + np.array([np.sin(exit_ang), -np.cos(exit_ang)]) * exit_dist
         leave_track = walk_track(np.array([p0, p1, p2]), subj.walk_speed * rng.uniform(0.9, 1.05), 0.0,
-                                 None, None, idle_before=0.0)
+                                 None, None, idle_before=0.3)
         leave_feet = plan_footsteps(leave_track, subj.cadence, subj.step_width, ball_fwd, foot_clear,
                                     initial_feet=geo.feet_ball, initial_yaw=geo.feet_yaw,
-                                    first_foot=int(rng.integers(2)))
+                                    first_foot=int(rng.integers(2)), ball_side=ball_side)
         n_leave = len(leave_feet.xy) + int(rng.uniform(0.4, 0.8) * FPS)
     else:
         n_leave = 0
@@ -339,7 +363,11 @@ def generate(index: int, seed: int) -> dict:
 
     # --- gait oscillations while walking (pelvis bob, sway, twist; arm swing)
     gait = 2 * np.pi * walk_phase
-    w_walk = np.convolve(walking.astype(float), np.hanning(11) / np.hanning(11).sum(), mode="same")
+    # Gait oscillations grow with the pelvis speed, so walking starts, stops and turns without pops.
+    speed = np.linalg.norm(np.gradient(root_xy, axis=0), axis=-1) * FPS
+    kern = np.hanning(9) / np.hanning(9).sum()
+    w_walk = np.clip(np.convolve(np.pad(speed, 4, mode="edge"), kern, mode="valid") / (0.8 * subj.walk_speed), 0, 1)
+    w_walk = w_walk * w_walk * (3 - 2 * w_walk)
     bob = 0.018 * h / 1.7 * np.cos(2 * gait - 2 * np.pi * STANCE_MID) * w_walk
     sway = 0.02 * np.cos(gait - 2 * np.pi * STANCE_MID / 2) * w_walk
     twist = np.radians(5.0) * np.sin(gait) * w_walk
@@ -373,10 +401,11 @@ def generate(index: int, seed: int) -> dict:
     elif plan.style == "lean_forward":
         lean += np.radians(rng.uniform(20, 32)) * style_w
     elif plan.style == "chin_on_hand":
-        lean += np.radians(rng.uniform(16, 24)) * style_w
+        lean += np.radians(rng.uniform(26, 34)) * style_w
     sitting_lean = lean_peak * (lean_up + 0.95 * lean_stand)
 
     # --- feet: ball plants -> ankle targets
+    foot_pitch = foot_pitch + sit_v[:, None] * geo.feet_pitch[None]
     ball = np.concatenate([foot_xy, np.full((n, 2, 1), body.foot_joint_height)], -1)
     ball[..., 2] += foot_lift
     foot_rot = rot_z(foot_yaw) @ rot_x(foot_pitch)
@@ -423,7 +452,7 @@ def generate(index: int, seed: int) -> dict:
             t_release = t_arrive + rng.uniform(1.0, 2.2)
         holds[side] = Hold(side, kinds[side], np.zeros(3), t_arrive - rng.uniform(0.55, 0.8), t_arrive,
                            t_release, t_release + rng.uniform(0.45, 0.7))
-    for attempt in range(4):
+    for attempt in range(ATTEMPTS):
         controls = make_controls(extra_lean, extra_roll)
         _, trunk_p = forward_kinematics(trunk_locals(controls), controls.pelvis_pos, off)
         short = False
@@ -437,7 +466,7 @@ def generate(index: int, seed: int) -> dict:
                 short = True
             else:
                 holds[side] = fitted
-        if not short or attempt == 3:
+        if not short or attempt == ATTEMPTS - 1:
             break
         # Some contact is out of reach: lean further towards the seat while the hands are down.
         for side in range(2):
@@ -445,7 +474,7 @@ def generate(index: int, seed: int) -> dict:
             if hold is None or hold.kind == "armrest":
                 continue
             w = ramp(t, hold.t_reach0, hold.t_arrive) - ramp(t, hold.t_release, hold.t_free)
-            extra_lean += np.radians(7.0) * w
+            extra_lean += np.radians(8.0) * w
             if holds[1 - side] is None or holds[1 - side].kind == "armrest":
                 extra_roll += (1.0 if side == 0 else -1.0) * np.radians(6.0) * w
     holds = [hd if hd is not None and hd.reachable else None for hd in holds]
@@ -457,7 +486,7 @@ def generate(index: int, seed: int) -> dict:
         leg = int(rng.integers(2))
         sgn = 1.0 if leg == 0 else -1.0
         knee_other = free_joints[:, J[("R_Knee", "L_Knee")[leg]]]
-        target = knee_other + np.array([-sgn * 0.10, -0.10, -0.20]) * h / 1.7
+        target = knee_other + np.array([-sgn * 0.05, -0.17, -0.15]) * h / 1.7
         cw = style_w
         controls.ankle_target[:, leg] = ankle_target[:, leg] * (1 - cw[:, None]) + target * cw[:, None]
         controls.foot_relax[:, leg] = cw
@@ -481,7 +510,7 @@ def generate(index: int, seed: int) -> dict:
         target = fk_palm * (1 - settle[:, None]) + thigh_rest * settle[:, None]
         fk_dir = _unit(fk_palm - free_joints[:, J[f"{s}_Wrist"]])
         direction = _unit(_mix(fk_dir, _unit(fwd * 1.0 - up * 0.5), settle))
-        pole = _unit(out * 0.7 - fwd * 0.7 - up * 0.3)
+        pole = _unit(out * (0.3 if chair.has_arms else 0.7) - fwd * 0.7 - up * 0.3)
         if plan.style == "lean_forward":
             target = _mix(target, knee + up * 0.06 + fwd * 0.02, style_w)
         if side == chin_hand:
@@ -618,7 +647,7 @@ class Hold:
 def fit_hold(hold: Hold, chair: Chair, geo: SitGeometry, body: Body, rng: np.random.Generator,
              shoulder: np.ndarray, arm_len: float, t: np.ndarray, keep_point: bool) -> Hold | None:
     """Choose a contact point that the hand can reach at its planned arrival, and hold it only
-    while it stays within reach (95 % of the arm, so the elbow never locks straight).
+    while it stays within reach (HOLD_REACH of the arm, so the elbow never locks straight).
 
     Returns None when no point of this kind is reachable at arrival; the caller then leans the
     trunk further towards the contacts and tries again.
@@ -626,18 +655,23 @@ def fit_hold(hold: Hold, chair: Chair, geo: SitGeometry, body: Body, rng: np.ran
     for attempt in range(6):
         point = hold.point if keep_point and attempt == 0 and hold.reachable else \
             contact_point(chair, hold.side, hold.kind, geo, body, rng)
-        ok = np.linalg.norm(shoulder - point, axis=-1) < 0.95 * arm_len
-        i_arr = int(round(hold.t_arrive * FPS))
+        ok = np.linalg.norm(shoulder - point, axis=-1) < HOLD_REACH * arm_len
         i_rel = min(int(round(hold.t_release * FPS)), len(t) - 1)
-        if i_arr >= len(t) or not ok[i_arr]:
+        # Arrive at the first reachable frame from a little before the planned arrival.
+        window = np.arange(int(round((hold.t_arrive - 0.25) * FPS)), int(round((hold.t_arrive + 0.6) * FPS)))
+        window = window[(window >= 0) & (window < min(len(t), i_rel))]
+        hits = window[ok[window]] if len(window) else window
+        if len(hits) == 0:
             continue
+        i_arr = int(hits[0])
+        shift = t[i_arr] - hold.t_arrive
         i_end = i_arr
         while i_end < i_rel and ok[i_end + 1]:
             i_end += 1
         if (i_end - i_arr) / FPS < 0.3:
             continue
         t_release = t[i_end] - 0.05
-        return Hold(hold.side, hold.kind, point, hold.t_reach0, hold.t_arrive, t_release,
+        return Hold(hold.side, hold.kind, point, hold.t_reach0 + shift, t[i_arr], t_release,
                     t_release + (hold.t_free - hold.t_release), True)
     return None
 
