@@ -19,10 +19,11 @@ import numpy as np
 from tqdm import tqdm
 
 from couch_addon.core import metrics
-from couch_addon.core.procedural_chairs import chair_by_id, world_to_chair
+from couch_addon.core.procedural_chairs import FAMILIES, chair_by_id, world_to_chair
 from couch_addon.core.skeleton import JOINT_INDEX, PELVIS_SEAT_CLEARANCE_FRACTION
 from model_export.capture_format import CONTACT_TYPES, SEATED_STYLES, events, iter_sequences
 from model_export.reference_mocap import reference_figures, sit_timing_figures
+from model_export.synth.subjects import SUBJECTS
 
 COVERAGE_MIN_SEQUENCES = 100  # sets at least this big must cover every type, family, style, subject
 # (figure, low, high): the bounds a capture set must meet.
@@ -163,9 +164,9 @@ def coverage(rows: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
     sectors = Counter(sector(r["start_angle"]) for r in rows)
     return {
         "contact_type": {k: sum(r["contact_type"] == k for r in rows) for k in CONTACT_TYPES},
-        "chair_family": dict(sorted(Counter(r["family"] for r in rows).items())),
+        "chair_family": {k: sum(r["family"] == k for r in rows) for k in FAMILIES},
         "style": {k: sum(r["style"] == k for r in rows) for k in SEATED_STYLES},
-        "subject": dict(sorted(Counter(str(r["subject"]) for r in rows).items())),
+        "subject": {str(s.subject_id): sum(r["subject"] == s.subject_id for r in rows) for s in SUBJECTS},
         "start_direction_deg": dict(sorted(sectors.items(), key=lambda kv: int(kv[0].split("..")[0]))),
     }
 

@@ -1,9 +1,12 @@
 """Analytic two-bone IK and bone-frame rotations, batched over frames.
 
 Used by the capture synthesis (legs to planted feet, hands to contacts) and by the contact lock
-that runs after the networks. A limb is a hinge chain (hip-knee-ankle, shoulder-elbow-wrist): the
-upper and lower bones share one hinge axis, so the middle joint's local rotation is a pure flexion
-about its rest hinge axis and the limb never twists through itself.
+that runs after the networks. A limb is a hinge chain (hip-knee-ankle, shoulder-elbow-wrist): in
+the solved pose the upper and lower bones share one hinge axis, so the limb bends in one plane
+and never twists through itself. The middle joint's local rotation is a flexion about the rest
+hinge axis up to SMPL's rest pose, whose thigh and shin (upper and fore arm) are not exactly
+perpendicular to that axis: the off-axis part is the rest misalignment (up to about 20 degrees at
+the knee), not a twist of the limb.
 """
 
 from __future__ import annotations

@@ -255,9 +255,17 @@ def matrix_to_6d(m: np.ndarray) -> np.ndarray:
 
 
 def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
-    """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any 6 numbers give a valid rotation."""
-    a = _normalize(d6[..., 0:3])
-    b = _normalize(d6[..., 3:6] - np.sum(a * d6[..., 3:6], -1, keepdims=True) * a)
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any 6 numbers give a valid rotation (a zero first
+    column falls back to +X, a second column parallel to the first to the axis least aligned)."""
+    d6 = np.asarray(d6, dtype=np.float64)
+    a_raw = d6[..., 0:3]
+    a_raw = np.where(np.linalg.norm(a_raw, axis=-1, keepdims=True) < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
+    a = _normalize(a_raw)
+    b_raw = d6[..., 3:6] - np.sum(a * d6[..., 3:6], -1, keepdims=True) * a
+    fallback = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
+    fallback = fallback - np.sum(a * fallback, -1, keepdims=True) * a
+    b_raw = np.where(np.linalg.norm(b_raw, axis=-1, keepdims=True) < 1e-9, fallback, b_raw)
+    b = _normalize(b_raw)
     c = np.cross(a, b)
     return np.stack([a, b, c], axis=-1)
 

@@ -510,7 +510,10 @@ def generate(index: int, seed: int) -> dict:
         target = fk_palm * (1 - settle[:, None]) + thigh_rest * settle[:, None]
         fk_dir = _unit(fk_palm - free_joints[:, J[f"{s}_Wrist"]])
         direction = _unit(_mix(fk_dir, _unit(fwd * 1.0 - up * 0.5), settle))
-        pole = _unit(out * (0.3 if chair.has_arms else 0.7) - fwd * 0.7 - up * 0.3)
+        # The elbow starts bent the way the hanging arm bends, so FK -> IK hands over smoothly.
+        fk_elbow, fk_shoulder = free_joints[:, J[f"{s}_Elbow"]], free_joints[:, J[f"{s}_Shoulder"]]
+        fk_pole = _unit(fk_elbow - 0.5 * (fk_shoulder + free_joints[:, J[f"{s}_Wrist"]]))
+        pole = _unit(_mix(fk_pole, _unit(out * (0.3 if chair.has_arms else 0.7) - fwd * 0.7 - up * 0.3), settle))
         if plan.style == "lean_forward":
             target = _mix(target, knee + up * 0.06 + fwd * 0.02, style_w)
         if side == chin_hand:

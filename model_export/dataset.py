@@ -1,0 +1,197 @@
+"""Training sets for the three networks, built from capture folders with `couch_addon.core.features`.
+
+    python -m model_export.dataset CAPTURE_DIR --out data/features.npz [--stride 3]
+
+- PoseNet: frame pairs (i -> i+1): X_i (the PoseNet input layout) and Y_{i+1} (its output layout).
+- ControlNet: windows of consecutive frames where the control is active (a hand with a contact,
+  the root within CONTROL_RADIUS of the seat goal): inputs (h~_i, phi_i), targets C+_{i+1}.
+- ContactNet: one sample per sequence with a contact: the chair-centric occupancy and extent,
+  and the contacts in the chair frame.
+
+Sequences on held-out chairs (``heldout_*``) and every tenth training sequence (by start position)
+go to validation, so validation means unseen chairs and unseen starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from couch_addon.core import features as F
+from couch_addon.core import sensors
+from couch_addon.core.procedural_chairs import Chair, chair_by_id, chair_to_world, world_to_chair
+from couch_addon.core.skeleton import JOINT_INDEX, facing_direction, forward_kinematics, quat_to_matrix
+from model_export.capture_format import events, load_sequence, read_index
+
+HANDS = (JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"])
+CONTROL_WINDOW = 60     # frames per ControlNet training window
+CONTROL_STRIDE = 20
+
+
+@lru_cache(maxsize=64)
+def chair_field(chair_id: str) -> tuple[Chair, sensors.MeshField]:
+    chair = chair_by_id(chair_id)
+    v, f, _ = chair.mesh()
+    return chair, sensors.MeshField(v, f)
+
+
+def goal_arrays(seq: dict[str, Any], root: np.ndarray, yaw: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame goal: the seat until the person stands up, then where they walk to."""
+    n = len(root)
+    ev = events(seq)
+    stand = ev.get("stand_start", n)
+    chair_yaw = float(seq["chair_pose"][3])
+    goal_pos = np.tile(seq["sit_target"].astype(np.float64), (n, 1))
+    goal_yaw = np.full(n, chair_yaw)
+    action = np.zeros((n, 3))
+    action[:stand, 2] = 1.0
+    if stand < n:
+        goal_pos[stand:] = root[-1] + np.array([0.0, 0.0, seq["root_pos"][-1, 2]])
+        goal_yaw[stand:] = yaw[-1]
+        action[stand:, 1] = 1.0
+    return {"pos": goal_pos, "yaw": goal_yaw, "dir": facing_direction(goal_yaw), "action": action,
+            "sitting_goal": np.arange(n) < stand}
+
+
+def sequence_features(seq: dict[str, Any], stride: int = 1) -> dict[str, np.ndarray]:
+    """All training arrays of one capture sequence."""
+    local = quat_to_matrix(seq["local_rot"].astype(np.float64))
+    glob_rot, joints = forward_kinematics(local, seq["root_pos"].astype(np.float64),
+                                          seq["rest_offsets"].astype(np.float64))
+    n = len(joints)
+    root, yaw = F.root_frames(joints[:, 0], glob_rot[:, 0])
+    goal = goal_arrays(seq, root, yaw)
+    chair, field = chair_field(str(seq["chair_id"]))
+    pose = seq["chair_pose"].astype(np.float64)
+    hands = joints[:, HANDS]
+    contacts = np.nan_to_num(seq["contact_points"].astype(np.float64))
+    mask = seq["contact_mask"].astype(bool)
+    near = np.linalg.norm((goal["pos"] - root)[:, :2], axis=-1) < F.CONTROL_RADIUS
+    active = mask[None, :] & (near & goal["sitting_goal"])[:, None]
+    hand_phase = seq["hand_phase"].astype(np.float64)
+    action = seq["action"].astype(np.float64)
+    prev = np.concatenate([joints[:1], joints[:-1]])
+
+    frames = np.arange(1, n - 1, stride)
+    nxt = frames + 1
+    cuboid, cylinder = sensors_for(chair, field, pose, root[frames], yaw[frames])
+    x = np.concatenate([
+        F.joint_block(joints[frames], glob_rot[frames], root[frames], yaw[frames], prev[frames]),
+        F.trajectory_block(root, yaw, action, frames),
+        F.goal_block(root, yaw, goal["pos"], goal["dir"], goal["action"], frames),
+        F.phase_block(seq["phase"][frames].astype(np.float64)),
+        F.control_block(hands, contacts, hand_phase, active, root, yaw, frames),
+        cuboid, cylinder,
+    ], -1)
+    y = np.concatenate([
+        F.joint_block(joints[nxt], glob_rot[nxt], root[nxt], yaw[nxt], joints[frames]),
+        F.root_delta_block(root, yaw, frames),
+        F.trajectory_block(root, yaw, action, nxt, F.FUTURE_OFFSETS),
+        F.phase_block(seq["phase"][nxt].astype(np.float64)),
+        seq["contact_labels"][nxt].astype(np.float64),
+        F.goal_root_block(root, yaw, goal["pos"], goal["yaw"], nxt),
+    ], -1)
+    assert x.shape[1] == F.POSENET_INPUT.size and y.shape[1] == F.POSENET_OUTPUT.size
+
+    out: dict[str, np.ndarray] = {"posenet_x": x.astype(np.float32), "posenet_y": y.astype(np.float32)}
+    # ControlNet windows over the active span (every frame: the LSTM needs consecutive frames).
+    act_frames = np.flatnonzero(active.any(1)[1:-1]) + 1
+    cx, cy, cm = [], [], []
+    if len(act_frames) >= CONTROL_WINDOW // 2:
+        a, b = act_frames[0], act_frames[-1]
+        for s in range(a, max(a + 1, b - CONTROL_WINDOW + 2), CONTROL_STRIDE):
+            fr = np.arange(s, min(s + CONTROL_WINDOW, n - 1))
+            if len(fr) < CONTROL_WINDOW:
+                fr = np.arange(max(1, n - 1 - CONTROL_WINDOW), n - 1)
+            cx.append(np.concatenate([F.hand_line_block(hands, contacts, active, yaw, fr),
+                                      F.hand_phase_window_block(hand_phase, active, fr)], -1))
+            cy.append(F.control_block(hands, contacts, hand_phase, active, root, yaw, fr + 1))
+            cm.append(active[fr + 1])
+    if cx:
+        out["controlnet_x"] = np.stack(cx).astype(np.float32)
+        out["controlnet_y"] = np.stack(cy).astype(np.float32)
+        out["controlnet_mask"] = np.stack(cm)
+    if mask.any():
+        occ, extent = contactnet_condition(chair, field)
+        c_chair = world_to_chair(contacts, pose) * mask[:, None]
+        out["contactnet_condition"] = np.concatenate([occ, extent])[None].astype(np.float32)
+        out["contactnet_contacts"] = np.concatenate([c_chair.reshape(-1), mask.astype(float)])[None].astype(
+            np.float32)
+    return out
+
+
+def sensors_for(chair: Chair, field: sensors.MeshField, pose: np.ndarray, root: np.ndarray,
+                yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """I and E for frames of one sequence (root (F, 3), yaw (F,)) around a posed chair."""
+    return sensors.sense(field, chair_bounds(chair), pose, root, yaw)
+
+
+def chair_bounds(chair: Chair) -> np.ndarray:
+    return chair.bounds()
+
+
+def contactnet_condition(chair: Chair, field: sensors.MeshField) -> tuple[np.ndarray, np.ndarray]:
+    """Chair-centric occupancy (512) of the chair's cuboid in its own frame, and its extent (3)."""
+    occ = sensors.chair_occupancy(field, chair_bounds(chair))
+    b = chair_bounds(chair)
+    return occ, b[1] - b[0]
+
+
+def split_of(entry: dict[str, Any]) -> str:
+    """Validation: held-out chairs, and every tenth training sequence."""
+    if entry["chair_id"].startswith("heldout"):
+        return "val"
+    return "val" if int(entry["sequence_id"].split("_")[-1]) % 10 == 9 else "train"
+
+
+def _one(args: tuple[str, str, int]) -> tuple[str, dict[str, np.ndarray]]:
+    folder, name, stride = args
+    seq = load_sequence(Path(folder) / name)
+    return name, sequence_features(seq, stride)
+
+
+def build(folder: str | Path, stride: int = 3, workers: int | None = None, progress: bool = True,
+          limit: int | None = None) -> dict[str, np.ndarray]:
+    """Every network's arrays for a capture folder, with `train_`/`val_` prefixes."""
+    entries = read_index(folder)["sequences"][:limit]
+    split = {e["file"]: split_of(e) for e in entries}
+    parts: dict[str, dict[str, list[np.ndarray]]] = {"train": {}, "val": {}}
+    jobs = [(str(folder), e["file"], stride) for e in entries]
+    with ProcessPoolExecutor(workers or 2) as pool:
+        for name, arrays in tqdm(pool.map(_one, jobs, chunksize=4), total=len(jobs), desc="features",
+                                 disable=not progress):
+            for k, v in arrays.items():
+                parts[split[name]].setdefault(k, []).append(v)
+    out: dict[str, np.ndarray] = {}
+    for s, d in parts.items():
+        for k, v in d.items():
+            out[f"{s}_{k}"] = np.concatenate(v)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.dataset", description=__doc__.splitlines()[0])
+    ap.add_argument("capture")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--stride", type=int, default=3, help="use every n-th frame for PoseNet pairs")
+    ap.add_argument("--workers", type=int, default=None)
+    args = ap.parse_args(argv)
+    arrays = build(args.capture, args.stride, args.workers)
+    np.savez(args.out, **arrays)
+    for k, v in arrays.items():
+        print(f"{k:32s} {v.shape}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+__all__ = ["build", "sequence_features", "chair_to_world"]

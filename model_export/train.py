@@ -1,0 +1,202 @@
+"""Train ContactNet, ControlNet and PoseNet on a capture folder and export them to one model file.
+
+    python -m model_export.train all --capture data/capture --out runs/main
+    python -m model_export.train posenet --capture data/capture --out runs/main --epochs 20
+    torchrun --nproc_per_node 4 -m model_export.train posenet --capture ... --out ...
+
+The features are built once into ``OUT/features.npz`` (reused by later runs), every network writes
+a resumable checkpoint and a loss-curve PNG into OUT, and ``OUT/couch_models.npz`` is (re)exported
+from the best checkpoints after each network finishes. ``--ship`` also copies it to
+``couch_addon/weights/``. ``--tiny`` trains small networks for a few epochs (tests, smoke runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model_export.contactnet import ContactNet, ContactNetConfig, ContactNetLoss
+from model_export.controlnet import ControlNet, ControlNetConfig, ControlNetLoss
+from model_export.dataset import build
+from model_export.export import export_models
+from model_export.posenet import PoseNet, PoseNetConfig, posenet_loss
+from model_export.trainer import fit
+
+NETWORKS = ("contactnet", "controlnet", "posenet")
+SHIPPED = Path(__file__).resolve().parents[1] / "couch_addon" / "weights" / "couch_models.npz"
+# Epochs and batch sizes of the shipped models (sized to train in under an hour on 2 CPU cores).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "posenet": {"epochs": 14, "batch_size": 256, "lr": 1e-3, "weight_decay": 1e-4},
+    "controlnet": {"epochs": 60, "batch_size": 32, "lr": 2e-3, "weight_decay": 1e-4},
+    "contactnet": {"epochs": 400, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4},
+}
+TINY: dict[str, dict[str, Any]] = {
+    "posenet": {"epochs": 3, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4},
+    "controlnet": {"epochs": 3, "batch_size": 8, "lr": 3e-3, "weight_decay": 1e-4},
+    "contactnet": {"epochs": 20, "batch_size": 16, "lr": 3e-3, "weight_decay": 1e-4},
+}
+
+
+def norm_stats(x: np.ndarray, axis: tuple[int, ...] = (0,), floor: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and std over samples; near-constant features get std 1 (left as they are)."""
+    x64 = x.astype(np.float64)
+    mean = x64.mean(axis)
+    std = x64.std(axis)
+    std = np.where(std < floor, 1.0, std)
+    return mean.astype(np.float32), std.astype(np.float32)
+
+
+def load_features(capture: str | Path, out: Path, stride: int, limit: int | None = None) -> dict[str, np.ndarray]:
+    path = out / "features.npz"
+    if path.exists():
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    arrays = build(capture, stride=stride, limit=limit)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "features.tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+    return arrays
+
+
+def _t(a: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(a))
+
+
+def prepare(net: str, data: dict[str, np.ndarray]) -> tuple[dict, dict, dict[str, np.ndarray], Any]:
+    """Normalised train/val tensors, the norm stats to export, and the loss for one network."""
+    if net == "posenet":
+        xm, xs = norm_stats(data["train_posenet_x"])
+        ym, ys = norm_stats(data["train_posenet_y"])
+        sets = [{"x": _t((data[f"{s}_posenet_x"] - xm) / xs), "y": _t((data[f"{s}_posenet_y"] - ym) / ys)}
+                for s in ("train", "val")]
+        return sets[0], sets[1], {"posenet/x_mean": xm, "posenet/x_std": xs, "posenet/y_mean": ym,
+                                  "posenet/y_std": ys}, posenet_loss
+    if net == "controlnet":
+        xm, xs = norm_stats(data["train_controlnet_x"], (0, 1))
+        ym, ys = norm_stats(data["train_controlnet_y"], (0, 1))
+        sets = [{"x": _t((data[f"{s}_controlnet_x"] - xm) / xs), "y": _t((data[f"{s}_controlnet_y"] - ym) / ys),
+                 "mask": _t(data[f"{s}_controlnet_mask"].astype(np.float32))} for s in ("train", "val")]
+        loss = ControlNetLoss(x_mean=_t(xm), x_std=_t(xs), y_mean=_t(ym), y_std=_t(ys))
+        return sets[0], sets[1], {"controlnet/x_mean": xm, "controlnet/x_std": xs, "controlnet/y_mean": ym,
+                                  "controlnet/y_std": ys}, loss
+    if net == "contactnet":
+        cm, cs = norm_stats(data["train_contactnet_condition"])
+        contacts = data["train_contactnet_contacts"]
+        present = np.repeat(contacts[:, 6:], 3, axis=1) > 0.5
+        coords = np.where(present, contacts[:, :6], np.nan)
+        ym = np.nanmean(coords, 0).astype(np.float32)
+        ys = np.maximum(np.nanstd(coords, 0), 1e-3).astype(np.float32)
+
+        def norm(s: str) -> dict[str, torch.Tensor]:
+            c = data[f"{s}_contactnet_contacts"].copy()
+            c[:, :6] = (c[:, :6] - ym) / ys * np.repeat(c[:, 6:], 3, axis=1)
+            return {"condition": _t((data[f"{s}_contactnet_condition"] - cm) / cs), "contacts": _t(c)}
+
+        return norm("train"), norm("val"), {"contactnet/x_mean": cm, "contactnet/x_std": cs,
+                                            "contactnet/y_mean": ym, "contactnet/y_std": ys}, ContactNetLoss()
+    raise ValueError(f"unknown network {net!r}; expected one of {NETWORKS} or 'all'")
+
+
+def make_model(net: str, tiny: bool) -> torch.nn.Module:
+    if net == "posenet":
+        return PoseNet(PoseNetConfig(num_experts=4, expert_hidden=(64,), i_encoder=(64, 16), e_encoder=(32, 8),
+                                     gating_hidden=(16,)) if tiny else PoseNetConfig())
+    if net == "controlnet":
+        return ControlNet(ControlNetConfig(hidden=32) if tiny else ControlNetConfig())
+    return ContactNet(ContactNetConfig(hidden=(64, 64), latent=8) if tiny else ContactNetConfig())
+
+
+def train_one(net: str, data: dict[str, np.ndarray], out: Path, *, tiny: bool, seed: int,
+              overrides: dict[str, Any], progress: bool = True) -> dict[str, Any]:
+    """Train one network (resuming its checkpoint if there is one); returns a summary."""
+    train, val, norm, loss = prepare(net, data)
+    model = make_model(net, tiny)
+    settings = {**(TINY if tiny else DEFAULTS)[net], **{k: v for k, v in overrides.items() if v is not None}}
+    t0 = time.time()
+    history = fit(model, loss, train, val, seed=seed, out_dir=out, name=net, progress=progress,
+                  sequence_batches=net == "controlnet", plot=True, **settings)
+    best = torch.load(out / f"{net}.best.pt", map_location="cpu", weights_only=True)
+    model.load_state_dict(best if isinstance(best, dict) and "model" not in best else best["model"])
+    model.eval()
+    summary = {"network": net, "seconds": round(time.time() - t0, 1), "epochs": settings["epochs"],
+               "train_samples": int(next(iter(train.values())).shape[0]),
+               "val_samples": int(next(iter(val.values())).shape[0]),
+               "first_val_loss": history["val_loss"][0], "best_val_loss": min(history["val_loss"]),
+               "last_val_loss": history["val_loss"][-1]}
+    torch.save({"model": model.state_dict(), "config": model.config}, out / f"{net}.final.pt")
+    np.savez(out / f"{net}.norm.npz", **{k.split("/")[1]: v for k, v in norm.items()})
+    (out / f"{net}.summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def export_run(out: Path, tiny: bool, float16: bool = False) -> Path | None:
+    """Export every network that has finished training in `out` to OUT/couch_models.npz."""
+    models: dict[str, torch.nn.Module | None] = {}
+    norm: dict[str, np.ndarray] = {}
+    for net in NETWORKS:
+        final = out / f"{net}.final.pt"
+        if not final.exists():
+            models[net] = None
+            continue
+        saved = torch.load(final, map_location="cpu", weights_only=False)
+        model = make_model(net, tiny)
+        model.load_state_dict(saved["model"])
+        models[net] = model.eval()
+        with np.load(out / f"{net}.norm.npz") as stats:
+            norm.update({f"{net}/{k}": stats[k] for k in stats.files})
+    if not any(models.values()):
+        return None
+    summaries = {net: json.loads((out / f"{net}.summary.json").read_text())
+                 for net in NETWORKS if (out / f"{net}.summary.json").exists()}
+    return export_models(out / "couch_models.npz", models["posenet"], models["controlnet"], models["contactnet"],
+                         norm, {"trained_on": str(out), "summaries": summaries, "tiny": tiny}, float16=float16)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.train", description=__doc__.splitlines()[0])
+    ap.add_argument("network", choices=[*NETWORKS, "all"])
+    ap.add_argument("--capture", required=True, help="capture folder (model_export.synth output)")
+    ap.add_argument("--out", required=True, help="run folder for features, checkpoints, curves, export")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=3, help="PoseNet uses every n-th frame")
+    ap.add_argument("--limit", type=int, default=None, help="use only the first N sequences")
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--batch-size", type=int, default=None)
+    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--tiny", action="store_true", help="small networks, few epochs")
+    ap.add_argument("--float16", action="store_true", help="store exported weights as float16")
+    ap.add_argument("--ship", action="store_true", help=f"copy the export to {SHIPPED}")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    data = load_features(args.capture, out, args.stride, args.limit)
+    nets = NETWORKS if args.network == "all" else (args.network,)
+    overrides = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr}
+    rank = int(os.environ.get("RANK", "0"))
+    for net in nets:
+        summary = train_one(net, data, out, tiny=args.tiny, seed=args.seed, overrides=overrides,
+                            progress=not args.no_progress)
+        if rank == 0:
+            print(f"{net}: {summary['seconds']} s, val loss {summary['first_val_loss']:.4f} -> "
+                  f"{summary['best_val_loss']:.4f} (best)")
+            path = export_run(out, args.tiny, args.float16)
+            print(f"exported {path} ({path.stat().st_size / 1e6:.1f} MB)" if path else "nothing exported")
+    if args.ship and rank == 0:
+        SHIPPED.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "couch_models.npz", SHIPPED)
+        print(f"shipped {SHIPPED}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
