@@ -5,8 +5,8 @@
 - PoseNet: frame pairs (i -> i+1): X_i (the PoseNet input layout) and Y_{i+1} (its output layout).
 - ControlNet: windows of consecutive frames where the control is active (a hand with a contact,
   the root within CONTROL_RADIUS of the seat goal): inputs (h~_i, phi_i), targets C+_{i+1}.
-- ContactNet: one sample per sequence with a contact: the chair-centric occupancy and extent,
-  and the contacts in the chair frame.
+- ContactNet (`contactnet_samples`): one sample per sequence with a contact: the chair-centric
+  occupancy and bounds, and the contacts relative to the chair's bounding box.
 
 Sequences on held-out chairs (``heldout_*``) and every tenth training sequence (by start position)
 go to validation, so validation means unseen chairs and unseen starts.
@@ -118,13 +118,34 @@ def sequence_features(seq: dict[str, Any], stride: int = 1) -> dict[str, np.ndar
         out["controlnet_x"] = np.stack(cx).astype(np.float32)
         out["controlnet_y"] = np.stack(cy).astype(np.float32)
         out["controlnet_mask"] = np.stack(cm)
-    if mask.any():
-        occ, extent = contactnet_condition(chair, field)
-        c_chair = world_to_chair(contacts, pose) * mask[:, None]
-        out["contactnet_condition"] = np.concatenate([occ, extent])[None].astype(np.float32)
-        out["contactnet_contacts"] = np.concatenate([c_chair.reshape(-1), mask.astype(float)])[None].astype(
-            np.float32)
     return out
+
+
+def contactnet_samples(folder: str | Path, mirror: bool = True) -> dict[str, np.ndarray]:
+    """ContactNet's data from a capture folder: per sequence with a contact, the chair's condition
+    and the contacts in box-relative units (`features.contacts_to_unit`), zero for absent hands,
+    then the two presence flags. `mirror` adds each training sample mirrored left-right (the
+    catalogue's chairs are symmetric, so the mirrored chair is the same chair)."""
+    out: dict[str, list[np.ndarray]] = {}
+    for entry in read_index(folder)["sequences"]:
+        if entry["contact_type"] == "none":
+            continue
+        seq = load_sequence(Path(folder) / entry["file"])
+        mask = seq["contact_mask"].astype(bool)
+        chair, field = chair_field(str(seq["chair_id"]))
+        bounds = chair_bounds(chair)
+        occ = sensors.chair_occupancy(field, bounds)
+        c = world_to_chair(np.nan_to_num(seq["contact_points"].astype(np.float64)), seq["chair_pose"])
+        split = split_of(entry)
+        versions = [(occ, c, mask)]
+        if mirror and split == "train":
+            flipped = c[::-1] * np.array([-1.0, 1.0, 1.0])
+            versions.append((occ.reshape(8, 8, 8)[::-1].ravel(), flipped, mask[::-1]))
+        for o, cc, m in versions:
+            unit = F.contacts_to_unit(cc, bounds) * m[:, None]
+            out.setdefault(f"{split}_contactnet_condition", []).append(F.contactnet_condition(o, bounds))
+            out.setdefault(f"{split}_contactnet_contacts", []).append(np.concatenate([unit.ravel(), m]))
+    return {k: np.stack(v).astype(np.float32) for k, v in out.items()}
 
 
 def sensors_for(chair: Chair, field: sensors.MeshField, pose: np.ndarray, root: np.ndarray,
@@ -135,13 +156,6 @@ def sensors_for(chair: Chair, field: sensors.MeshField, pose: np.ndarray, root: 
 
 def chair_bounds(chair: Chair) -> np.ndarray:
     return chair.bounds()
-
-
-def contactnet_condition(chair: Chair, field: sensors.MeshField) -> tuple[np.ndarray, np.ndarray]:
-    """Chair-centric occupancy (512) of the chair's cuboid in its own frame, and its extent (3)."""
-    occ = sensors.chair_occupancy(field, chair_bounds(chair))
-    b = chair_bounds(chair)
-    return occ, b[1] - b[0]
 
 
 def split_of(entry: dict[str, Any]) -> str:

@@ -26,7 +26,7 @@ import torch
 
 from model_export.contactnet import ContactNet, ContactNetConfig, ContactNetLoss
 from model_export.controlnet import ControlNet, ControlNetConfig, ControlNetLoss
-from model_export.dataset import build
+from model_export.dataset import build, contactnet_samples
 from model_export.export import export_models
 from model_export.posenet import PoseNet, PoseNetConfig, posenet_loss
 from model_export.trainer import fit
@@ -35,9 +35,9 @@ NETWORKS = ("contactnet", "controlnet", "posenet")
 SHIPPED = Path(__file__).resolve().parents[1] / "couch_addon" / "weights" / "couch_models.npz"
 # Epochs and batch sizes of the shipped models (sized to train in under an hour on 2 CPU cores).
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "posenet": {"epochs": 14, "batch_size": 256, "lr": 1e-3, "weight_decay": 1e-4},
-    "controlnet": {"epochs": 60, "batch_size": 32, "lr": 2e-3, "weight_decay": 1e-4},
-    "contactnet": {"epochs": 400, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4},
+    "posenet": {"epochs": 30, "batch_size": 512, "lr": 1e-3, "weight_decay": 1e-4},
+    "controlnet": {"epochs": 30, "batch_size": 32, "lr": 2e-3, "weight_decay": 1e-4},
+    "contactnet": {"epochs": 310, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4},
 }
 TINY: dict[str, dict[str, Any]] = {
     "posenet": {"epochs": 3, "batch_size": 64, "lr": 1e-3, "weight_decay": 1e-4},
@@ -179,8 +179,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     out = Path(args.out)
-    data = load_features(args.capture, out, args.stride, args.limit)
     nets = NETWORKS if args.network == "all" else (args.network,)
+    data: dict[str, np.ndarray] = {}
+    if set(nets) - {"contactnet"}:
+        data.update(load_features(args.capture, out, args.stride, args.limit))
+    if "contactnet" in nets:
+        data.update(contactnet_samples(args.capture))
     overrides = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr}
     rank = int(os.environ.get("RANK", "0"))
     for net in nets:

@@ -73,7 +73,7 @@ POSENET_OUTPUT = Layout((("J", J_SIZE), ("root_delta", ROOT_DELTA_SIZE), ("T_fut
                          ("Phi", PHASE_SIZE), ("contacts", CONTACT_LABEL_SIZE), ("goal_root", GOAL_ROOT_SIZE)))
 CONTROLNET_INPUT = Layout((("h_line", HAND_LINE_SIZE), ("phi_window", HAND_PHASE_WINDOW_SIZE)))
 CONTROLNET_OUTPUT = Layout((("h_future", 2 * 3 * len(CONTROL_OFFSETS)), ("phi_future", 2 * len(CONTROL_OFFSETS))))
-CONTACTNET_CONDITION = Layout((("occupancy", 512), ("extent", 3)))
+CONTACTNET_CONDITION = Layout((("occupancy", 512), ("bounds", 6)))
 CONTACTNET_CONTACTS = Layout((("contacts", 6), ("present", 2)))
 # Indices (into the PoseNet input) that drive the gating network: phase, current action,
 # current goal action and the hands' current local phases (from C).
@@ -230,3 +230,24 @@ def goal_root_block(root: np.ndarray, yaw: np.ndarray, goal_pos: np.ndarray, goa
     fwd = np.stack([np.sin(yaw[frames]), -np.cos(yaw[frames])], -1)[:, None]
     d = dirs_to_root(fwd, goal_yaw[frames])[:, 0]
     return np.concatenate([rel, d], -1)
+
+
+# ---------------------------------------------------------------- ContactNet's chair-centric frame
+
+def contactnet_condition(occupancy: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """ContactNet's condition: the cuboid's occupancy (512) in the chair frame and the chair's
+    bounding box (min xyz, max xyz) in that frame."""
+    return np.concatenate([np.ravel(occupancy), np.ravel(bounds)])
+
+
+def contacts_to_unit(contacts: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Chair-frame contacts (..., 3) to coordinates relative to the bounding box (0..1 inside).
+
+    ContactNet predicts in these units, aligned with its occupancy cuboid, so that a taller or
+    wider chair than any seen in training still maps the seat and armrests to familiar cells."""
+    return (contacts - bounds[0]) / (bounds[1] - bounds[0])
+
+
+def unit_to_contacts(unit: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Inverse of contacts_to_unit."""
+    return bounds[0] + unit * (bounds[1] - bounds[0])

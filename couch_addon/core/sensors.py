@@ -3,8 +3,9 @@
 Both sensors sample the chair's occupancy at fixed cells, so they need fast distance queries on the
 chair's triangle mesh. `MeshField` answers them: it is built once per chair (in the chair's own,
 canonical frame) and stores the signed distance on a regular grid (2 cm over the mesh's bounding
-box padded by 25 cm); queries are trilinear look-ups, ~tens of microseconds for a frame's cells.
-The grid values themselves are exact (see `MeshField` for how they are computed).
+box padded by 25 cm); queries are trilinear look-ups (~45 us for the 1408 cells of E on one core).
+The grid values themselves are exact (see `MeshField` for how they are computed). I's occupancy
+does not depend on the character, so it is computed once per chair, exactly, and cached.
 
 Frames (DESIGN.md, features.py):
 - *chair frame*: the chair's canonical frame; a chair pose maps it to the world, either
@@ -231,26 +232,31 @@ def _solid_angles(p: np.ndarray, va: np.ndarray, vb: np.ndarray, vc: np.ndarray)
 class MeshField:
     """Distance and inside/outside queries on one chair mesh, built once, queried every frame.
 
-    Inside test: a point is inside when it is inside ANY closed shell of the mesh. The mesh is
-    split into connected components (after welding coincident vertices) and the generalised
-    winding number (sum of signed solid angles / 4 pi) is computed per component; the point is
-    inside when |w| > 0.5 for some component. Per-component absolute values make overlapping
-    shells (our box chairs are unions of boxes whose volumes overlap) and shells with flipped
-    orientation work; small holes only blur w near the hole instead of breaking a ray parity.
+    Everything is in the mesh's own frame (for chairs: the canonical chair frame).
+
+    Inside: a point is inside when it is inside ANY closed shell of the mesh, so unions of
+    overlapping shells (our box chairs) work. Coincident vertices are welded, the mesh is split
+    into edge-connected components and each component is oriented outward by its signed volume.
+    - exact (`contains_exact`): generalised winding number per component (sum of solid angles
+      / 4 pi), inside when |w| > 0.5 for some component. Robust to flipped shells, overlaps and
+      small holes (a hole only blurs w near it). Cost O(points x triangles).
+    - grid (`contains`): signed ray crossings along grid columns (entering +1, leaving -1, nonzero
+      rule), once along each of x, y and z, majority of the three per node: a hole corrupts one
+      family near it and is outvoted. Cost O(nodes + crossings), independent of point count.
 
     Distance: unsigned distance to the nearest triangle. Inside overlapping shells the nearest
     triangle may be an internal face (e.g. an armrest face buried in a sofa's base), so the signed
     distance inside is -(distance to the nearest triangle), which can be less deep than the union's
     true depth; outside it is exact. Sensors only need occupancy, where inside is 1 anyway.
 
-    Grid: signed distance at nodes spacing `spacing` over the mesh bounds padded by `pad`, exact
-    at the nodes, computed by octree culling: blocks of 2^l nodes keep only the triangles that can
-    be nearest to some node inside them (d_t(centre) <= d_min(centre) + 2 r), halving down to nodes;
-    the winding number is evaluated once per block that no surface crosses, and per node only next
-    to the surface. Queries (`signed_distance`, `distance`, `contains`, `occupancy`) interpolate
-    trilinearly; beyond the grid they return the grid value at the clamped point plus the distance
-    to it, an upper bound that is always >= pad (so any occupancy with step <= pad is exactly 0
-    there). `*_exact` methods skip the grid (brute force over all triangles; slower).
+    Grid: signed distance at nodes `spacing` apart over the mesh bounds padded by `pad`, exact at
+    the nodes (octree culling, see `_grid_distances`). Queries (`signed_distance`, `distance`,
+    `contains`, `occupancy`) interpolate trilinearly (measured error <= spacing / 2 in the grid);
+    beyond the grid they return the value at the clamped point plus the distance to it, an upper
+    bound that is always >= pad (so any occupancy with step <= pad is exactly 0 there). Build time
+    (one core): 0.2-0.8 s for the procedural chairs (<= 120 triangles); dense meshes cost more
+    (~3 s at 2k triangles, ~10 s at 8k), so decimate user meshes or raise `spacing` for them.
+    `*_exact` methods skip the grid (brute force over all triangles).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, spacing: float = GRID_SPACING,
@@ -274,8 +280,14 @@ class MeshField:
         ab, ac = b - a, c - a
         self._tri = np.concatenate([a, ab, ac, np.stack([np.sum(ab * ab, 1), np.sum(ac * ac, 1),
                                                          np.sum(ab * ac, 1)], 1)], 1)
-        # Orientation of every component (+1 outward, -1 inside out) from its signed volume.
-        vol = np.add.reduceat(np.einsum("ij,ij->i", a, np.cross(b, c)), self._comp_starts)
+        # Orientation of every component (+1 outward, -1 inside out) from its signed volume, taken
+        # about the component's own area-weighted centre so an open shell still gets a sensible sign.
+        cross = np.cross(b - a, c - a)
+        area = np.linalg.norm(cross, axis=1)
+        centre = np.add.reduceat((a + b + c) / 3 * area[:, None], self._comp_starts) / np.maximum(
+            np.add.reduceat(area, self._comp_starts), 1e-30)[:, None]
+        o = centre[comp]
+        vol = np.add.reduceat(np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)), self._comp_starts)
         self._orientation = np.where(vol < 0, -1.0, 1.0)
         used = verts[np.unique(tris)]
         self.bounds = np.stack([used.min(0), used.max(0)])   # (2, 3) of the mesh, in its own frame
@@ -379,7 +391,7 @@ class MeshField:
 
         They do not depend on the character, so they are computed once, exactly, and cached.
         """
-        return self._cuboid(bbox)[1]
+        return self._cuboid(bbox)[1].copy()
 
     def _cuboid(self, bbox: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Cached (voxel centres (512, 3), occupancies (512,)) of I over a chair-frame box."""
@@ -388,7 +400,9 @@ class MeshField:
         hit = self._cuboid_cache.get(key)
         if hit is None:
             centres = cuboid_centres(box)
-            hit = (centres, self.occupancy_exact(centres, cuboid_step(box)))
+            occ = self.occupancy_exact(centres, cuboid_step(box))
+            centres.flags.writeable = occ.flags.writeable = False   # shared by every later call
+            hit = (centres, occ)
             self._cuboid_cache[key] = hit
         return hit
 
@@ -613,7 +627,7 @@ def sense(field: MeshField, bbox: np.ndarray | None, chair_pose: np.ndarray, roo
 
 def chair_occupancy(field: MeshField, bbox: np.ndarray | None = None) -> np.ndarray:
     """(512,) occupancy channel of I (chair-frame, character-independent), e.g. for ContactNet."""
-    return field.cuboid_occupancy(bbox).copy()
+    return field.cuboid_occupancy(bbox)
 
 
 def posed_sdf(field: MeshField, chair_pose: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:

@@ -159,6 +159,41 @@ def test_meshfield_overlapping_and_flipped_shells() -> None:
     np.testing.assert_array_equal(two.contains(q), [True, True, True, False, False])
 
 
+def test_every_ray_family_of_the_grid_sign_is_right(armchair: tuple[Chair, S.MeshField]) -> None:
+    """The grid's inside flags vote over rays along x, y and z; each family must be right alone."""
+    chair, field = armchair
+    assert field.grid is not None and field.grid_origin is not None
+    n = np.array(field.grid.shape)
+    ijk = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1)
+    nodes = field.grid_origin + ijk * field.spacing
+    sdf = chair.sdf(nodes.reshape(-1, 3)).reshape(tuple(n))
+    clear = np.abs(sdf) > 1e-4
+    assert (sdf < -1e-4).sum() > 1000
+    for axis in range(3):
+        inside = field._ray_inside(field.grid_origin, n, axis)
+        np.testing.assert_array_equal(inside[clear], (sdf < 0)[clear], err_msg=f"axis {axis}")
+
+
+def test_grid_sign_survives_flipped_shells_and_holes() -> None:
+    chair = chair_by_id("train_012")
+    v, f, _ = chair.mesh()
+    p = np.random.default_rng(8).uniform(*chair.bounds(), (6000, 3))
+    sdf = chair.sdf(p)
+    clear = np.abs(sdf) > 0.02
+    seat, back = chair.part_boxes("seat")[0], chair.part_boxes("back")[0]
+    flipped = f.copy()
+    for box in (seat, back):                                     # two big boxes inside out
+        flipped[12 * box:12 * box + 12] = flipped[12 * box:12 * box + 12, ::-1]
+    # The seat loses its bottom face: rays along z through it now count the seat (and the
+    # backrest above it) wrongly, the x and y rays outvote them.
+    holed = np.delete(f, [12 * seat, 12 * seat + 1], axis=0)
+    for faces in (flipped, holed):
+        field = S.MeshField(v, faces)
+        assert ((sdf < -0.02) & field.contains_exact(p)).sum() > 100
+        np.testing.assert_array_equal(field.contains(p)[clear], (sdf < 0)[clear])
+        np.testing.assert_array_equal(field.contains_exact(p)[clear], (sdf < 0)[clear])
+
+
 def test_posed_sdf_is_world_space(armchair: tuple[Chair, S.MeshField]) -> None:
     chair, field = armchair
     pose = np.array([1.0, -0.5, 0.0, 2.0])
