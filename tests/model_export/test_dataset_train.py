@@ -84,7 +84,7 @@ def test_train_cli_tiny_end_to_end(capture: Path, tmp_path: Path) -> None:
         xm, xs, ym, ys = n["x_mean"], n["x_std"], n["y_mean"], n["y_std"]
     with torch.no_grad():
         ref = net(torch.from_numpy((x - xm) / xs)).numpy() * ys + ym
-    np.testing.assert_allclose(models.posenet(x), ref, atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(models.posenet(x), ref, atol=1e-5, rtol=1e-5)
     # Resuming a finished run trains nothing more and keeps the export loadable.
     assert train_main(["contactnet", "--capture", str(capture), "--out", str(out), "--tiny", "--no-progress"]) == 0
     assert load_models(out / "couch_models.npz").contactnet is not None
