@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from couch_addon.core.features import layout_fingerprint
+from couch_addon.core.features import CONTACTNET_CONDITION, layout_fingerprint
 from couch_addon.core.nets import FORMAT_VERSION, ModelFileError, load_models
 from model_export import trainer
 from model_export.contactnet import ContactNet, ContactNetConfig, ContactNetLoss
@@ -22,6 +22,7 @@ from model_export.export import export_models, write_npz
 from model_export.posenet import PoseNet, PoseNetConfig, posenet_loss
 from model_export.trainer import fit
 
+COND = CONTACTNET_CONDITION.size  # chair occupancy 512 + bounds 6
 ROOT = Path(__file__).resolve().parents[2]
 TOL = 1e-5          # float32 weights: numpy and torch agree to rounding
 TOL_FP16 = 1e-3     # float16 storage vs the float32 torch model, raw outputs of magnitude ~1 (measured 1e-4)
@@ -47,7 +48,7 @@ def build(pose_cfg: PoseNetConfig | None = None, control_cfg: ControlNetConfig |
     torch.manual_seed(seed)
     pose, control, contact = PoseNet(pose_cfg).eval(), ControlNet(control_cfg).eval(), ContactNet(contact_cfg).eval()
     norm = make_norm(np.random.default_rng(seed), {"posenet": (3974, 321), "controlnet": (68, 56),
-                                                   "contactnet": (515, 6)})
+                                                   "contactnet": (COND, 6)})
     return pose, control, contact, norm
 
 
@@ -120,7 +121,7 @@ def test_controlnet_steps_match_torch_sequence(tmp_path: Path) -> None:
 def test_contactnet_decoder_matches_torch(tmp_path: Path) -> None:
     _, _, contact, norm = build()
     models = load_models(export_models(tmp_path / "m.npz", None, None, contact, norm, {"note": "x"}))
-    cond = raw_input(norm, "contactnet/x", (515,))
+    cond = raw_input(norm, "contactnet/x", (COND,))
     z = np.random.default_rng(5).normal(size=(7, 16)).astype(np.float32)
     with torch.no_grad():
         cn = torch.from_numpy((cond - norm["contactnet/x_mean"]) / norm["contactnet/x_std"])
@@ -253,7 +254,7 @@ def test_controlnet_loss_masks_hands_without_contact() -> None:
 def test_contactnet_loss_ignores_absent_coordinates() -> None:
     torch.manual_seed(0)
     model = ContactNet(TINY_CONTACT).eval()
-    cond = torch.randn(4, 515)
+    cond = torch.randn(4, COND)
     contacts = torch.cat([torch.randn(4, 6), torch.tensor([[1.0, 0.0]] * 4)], 1)
     moved = contacts.clone()
     moved[:, 3:6] += 10.0      # the absent right hand's coordinates
@@ -372,7 +373,7 @@ from model_export.contactnet import ContactNet, ContactNetConfig, ContactNetLoss
 from model_export.trainer import fit
 torch.manual_seed(0)
 g = torch.Generator().manual_seed(0)
-data = {"condition": torch.randn(40, 515, generator=g),
+data = {"condition": torch.randn(40, ContactNetConfig().condition_size, generator=g),
         "contacts": torch.cat([torch.randn(40, 6, generator=g), torch.ones(40, 2)], 1)}
 model = ContactNet(ContactNetConfig(hidden=(16,), latent=2))
 hist = fit(model, ContactNetLoss(), data, data, epochs=2, batch_size=8, lr=1e-3, weight_decay=0.0, seed=0,
