@@ -1,0 +1,239 @@
+"""Auto-regressive synthesis (paper section 4.5), numpy only: PoseNet every frame, ControlNet near
+the chair, both through `couch_addon.core.nets`, features through `couch_addon.core.features`.
+
+First version, groundwork for issue 4 (not yet its rollout): from the capture's idle standing
+pose at a start position and heading, PoseNet walks towards the seat goal, turns and starts to
+sit; ControlNet drives the hands once inside CONTROL_RADIUS when contacts are given. Each step
+builds X_i exactly as the dataset does (same block functions, a 61-frame window whose key frames
+hold the past trajectory from the history and the future trajectory the network predicted),
+clips it to 4 standard deviations of the training data, runs PoseNet, moves the root by the
+predicted root delta and poses the body by FK of the predicted rotations.
+
+Known, seen in renders of the shipped weights: the character walks up and turns well, but sits
+down short of the seat (pelvis about 0.4 m in front of it, half-way down) and then slides back
+onto it. No seated interaction or stand-up yet, no contact lock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from couch_addon.core import features as F
+from couch_addon.core import sensors
+from couch_addon.core.nets import Models
+from couch_addon.core.skeleton import (
+    JOINT_INDEX,
+    NUM_NET_JOINTS,
+    PARENTS,
+    Body,
+    forward_kinematics,
+    global_to_local,
+    rot_y,
+    rot_z,
+    sixd_to_matrix,
+)
+
+WINDOW = 61            # frames -30..30 around the pivot (index 30)
+PIVOT_FRAME = 30
+SIT = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class Scene:
+    """What the rollout needs about the chair and the task, all in world coordinates."""
+
+    field: sensors.MeshField
+    chair_pose: np.ndarray          # (x, y, z, yaw) of the chair's canonical frame
+    bounds: np.ndarray              # (2, 3) chair bounding box in its canonical frame
+    goal_pos: np.ndarray            # seated pelvis target (3,)
+    goal_yaw: float                 # heading when seated (the chair's facing)
+    contacts: np.ndarray            # (2, 3) palm targets; NaN rows = no contact for that hand
+
+
+@dataclass
+class State:
+    joints: np.ndarray               # (24, 3) world
+    glob_rot: np.ndarray             # (22, 3, 3) world
+    prev_joints: np.ndarray          # (24, 3) one frame earlier
+    root: np.ndarray                 # (3,) on the floor
+    yaw: float
+    phase: float = 0.0
+    history_root: list[np.ndarray] = field(default_factory=list)
+    history_yaw: list[float] = field(default_factory=list)
+    history_action: list[np.ndarray] = field(default_factory=list)
+    history_hand_phase: list[np.ndarray] = field(default_factory=list)
+    future: np.ndarray | None = None         # (6, 7) predicted future keys in the root frame
+    control: np.ndarray | None = None        # (56,) last ControlNet output (C+)
+    control_state: object | None = None
+
+
+def _yaw_rot(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def standing_pose(body: Body, start: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Standing with the arms hanging (the capture's idle pose): world joints (24, 3) and global
+    rotations (24, 3, 3) at `start` facing `yaw`."""
+    local = np.tile(np.eye(3), (24, 1, 1))
+    local[0] = _yaw_rot(yaw)
+    for side, sign in (("L", 1.0), ("R", -1.0)):
+        local[JOINT_INDEX[f"{side}_Shoulder"]] = rot_y(sign * np.radians(87.0))
+        local[JOINT_INDEX[f"{side}_Elbow"]] = rot_z(-sign * np.radians(14.0))
+    pelvis = np.array([start[0], start[1], body.standing_pelvis_height - 0.012 * body.height])
+    glob, joints = forward_kinematics(local, pelvis, body.offsets)
+    return joints, glob
+
+
+def standing_state(body: Body, start: np.ndarray, yaw: float) -> State:
+    """The capture's idle standing pose at `start` facing `yaw`, with a still history."""
+    joints, glob = standing_pose(body, start, yaw)
+    root = np.array([start[0], start[1], 0.0])
+    st = State(joints, glob[:NUM_NET_JOINTS], joints.copy(), root, float(yaw))
+    for _ in range(PIVOT_FRAME + 1):
+        st.history_root.append(root.copy())
+        st.history_yaw.append(float(yaw))
+        st.history_action.append(np.array([1.0, 0.0, 0.0]))
+        st.history_hand_phase.append(np.zeros(2))
+    return st
+
+
+def _window(st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """61-frame root/yaw/action arrays whose key frames hold the past and the predicted future."""
+    root = np.repeat(st.root[None], WINDOW, 0)
+    yaw = np.full(WINDOW, st.yaw)
+    action = np.repeat(st.history_action[-1][None], WINDOW, 0)
+    for k in range(PIVOT_FRAME + 1):
+        root[PIVOT_FRAME - k] = st.history_root[-1 - k]
+        yaw[PIVOT_FRAME - k] = st.history_yaw[-1 - k]
+        action[PIVOT_FRAME - k] = st.history_action[-1 - k]
+    if st.future is not None:
+        rot = _yaw_rot(st.yaw)
+        for j, off in enumerate(F.FUTURE_OFFSETS):
+            key = st.future[j]
+            root[PIVOT_FRAME + off] = st.root + rot @ np.array([key[0], key[1], 0.0])
+            d = rot[:2, :2] @ key[2:4]
+            yaw[PIVOT_FRAME + off] = np.arctan2(d[0], -d[1])
+            action[PIVOT_FRAME + off] = key[4:7]
+    return root, yaw, action
+
+
+def control_active(st: State, scene: Scene) -> np.ndarray:
+    near = np.linalg.norm((scene.goal_pos - st.root)[:2]) < F.CONTROL_RADIUS
+    return ~np.isnan(scene.contacts[:, 0]) & near
+
+
+def posenet_input(st: State, scene: Scene) -> np.ndarray:
+    """X_i in the PoseNet input layout."""
+    root, yaw, action = _window(st)
+    frames = np.array([PIVOT_FRAME])
+    goal_pos = np.repeat(scene.goal_pos[None], WINDOW, 0)
+    goal_dir = np.repeat(np.array([[np.sin(scene.goal_yaw), -np.cos(scene.goal_yaw)]]), WINDOW, 0)
+    goal_action = np.repeat(SIT[None], WINDOW, 0)
+    control = st.control if st.control is not None else np.zeros(F.CONTROL_SIZE)
+    control = _mask_control(control, control_active(st, scene))
+    cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
+    return np.concatenate([
+        F.joint_block(st.joints[None], st.glob_rot[None], st.root[None], np.array([st.yaw]), st.prev_joints[None])[0],
+        F.trajectory_block(root, yaw, action, frames)[0],
+        F.goal_block(root, yaw, goal_pos, goal_dir, goal_action, frames)[0],
+        F.phase_block(np.array([st.phase]))[0],
+        control, cub, cyl,
+    ])
+
+
+def _mask_control(control: np.ndarray, active: np.ndarray) -> np.ndarray:
+    out = control.copy()
+    for h in range(2):
+        if not active[h]:
+            out[h * 21:(h + 1) * 21] = 0.0
+            out[42 + h * 7:42 + (h + 1) * 7] = 0.0
+    return out
+
+
+def apply_output(st: State, y: np.ndarray, body: Body) -> State:
+    """Move to frame i+1 from PoseNet's output Y_{i+1}."""
+    o = F.POSENET_OUTPUT
+    delta = y[o.slice("root_delta")]
+    rot_i = _yaw_rot(st.yaw)
+    root = st.root + rot_i @ np.array([delta[0], delta[1], 0.0])
+    yaw = st.yaw + float(delta[2])
+    rot = _yaw_rot(yaw)
+    j = y[o.slice("J")].reshape(NUM_NET_JOINTS, 12)
+    pelvis = j[0, :3] @ rot.T + root
+    glob22 = rot @ sixd_to_matrix(j[:, 3:9])
+    # Pose by FK of the predicted rotations on the body's own bones: bones stay rigid, and the
+    # joints are what a rig keyed with these rotations shows. Palms (22, 23) follow the wrists.
+    glob = np.concatenate([glob22, glob22[[PARENTS[22], PARENTS[23]]]])
+    local = global_to_local(glob)
+    glob, joints = forward_kinematics(local, pelvis, body.offsets)
+    glob = glob[:NUM_NET_JOINTS]
+    phi = y[o.slice("Phi")]
+    future = y[o.slice("T_future")].reshape(len(F.FUTURE_OFFSETS), F.T_KEY)
+    sitting = future[0, 6] > 0.5
+    phase = float(np.clip(phi[0], 0, 1)) if sitting else _walk_phase(phi)
+    nxt = State(joints, glob, st.joints, root, yaw, phase, st.history_root[-PIVOT_FRAME:] + [root],
+                st.history_yaw[-PIVOT_FRAME:] + [yaw], st.history_action[-PIVOT_FRAME:] + [future[0, 4:7]],
+                st.history_hand_phase, future, st.control, st.control_state)
+    return nxt
+
+
+def _walk_phase(phi: np.ndarray) -> float:
+    """The walk cycle from the predicted (Phi, sin, cos): the angle gives the cycle, the raw value
+    picks the side of the wrap (so an idle 0 does not read as 0.99)."""
+    angle = (np.arctan2(phi[1], phi[2]) / (2 * np.pi)) % 1.0
+    best = min((angle, angle - 1.0), key=lambda c: abs(c - phi[0]))
+    return float(np.clip(best, 0.0, 1.0 - 1e-6))
+
+
+def controlnet_step(models: Models, st: State, scene: Scene) -> State:
+    """ControlNet's C+ for the next frame from the palms' straight lines and the phase window."""
+    active = control_active(st, scene)
+    contacts = np.nan_to_num(scene.contacts)
+    hands = st.joints[[JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"]]][None]
+    line = F.hand_line_block(hands, contacts, active[None], np.array([st.yaw]), np.array([0]))[0]
+    ph = np.zeros((WINDOW, 2))
+    for k in range(PIVOT_FRAME + 1):
+        ph[PIVOT_FRAME - k] = st.history_hand_phase[-1 - k]
+    if st.control is not None:
+        fut = st.control[42:].reshape(2, 7).T  # keys 0..6 over [0, 1] s
+        for k, off in enumerate(F.CONTROL_OFFSETS[1:], start=1):
+            ph[PIVOT_FRAME + off] = fut[k]
+    window = F.hand_phase_window_block(ph, np.repeat(active[None], WINDOW, 0), np.array([PIVOT_FRAME]))[0]
+    state = st.control_state if st.control_state is not None else models.controlnet.init_state(1)
+    out, state = models.controlnet.step(np.concatenate([line, window])[None], state)
+    c = _mask_control(out[0], active)
+    hand_phase = np.clip(c[42:].reshape(2, 7)[:, 0], 0, 1)
+    st.control, st.control_state = c, state
+    st.history_hand_phase = st.history_hand_phase[-PIVOT_FRAME:] + [hand_phase]
+    return st
+
+
+INPUT_CLIP = 4.0  # standard deviations: keeps a drifting rollout inside what PoseNet was trained on
+
+
+def clip_to_data(models: Models, x: np.ndarray) -> np.ndarray:
+    n = models.posenet.norm
+    std = 1.0 / n.x_inv_std
+    return np.clip(x, n.x_mean - INPUT_CLIP * std, n.x_mean + INPUT_CLIP * std)
+
+
+def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_yaw: float,
+            frames: int) -> dict[str, np.ndarray]:
+    """Synthesise `frames` frames; returns world joints (T, 24, 3), global rotations (T, 22, 3, 3),
+    root (T, 3), yaw (T,), phase (T,), hand phases (T, 2)."""
+    st = standing_state(body, start, start_yaw)
+    out: dict[str, list] = {"joints": [], "glob_rot": [], "root": [], "yaw": [], "phase": [], "hand_phase": []}
+    for _ in range(frames):
+        if models.controlnet is not None and control_active(st, scene).any():
+            st = controlnet_step(models, st, scene)
+        else:
+            st.history_hand_phase = st.history_hand_phase[-PIVOT_FRAME:] + [np.zeros(2)]
+        y = models.posenet(clip_to_data(models, posenet_input(st, scene)))
+        st = apply_output(st, y, body)
+        for k, v in (("joints", st.joints), ("glob_rot", st.glob_rot), ("root", st.root), ("yaw", st.yaw),
+                     ("phase", st.phase), ("hand_phase", st.history_hand_phase[-1])):
+            out[k].append(v)
+    return {k: np.asarray(v) for k, v in out.items()}

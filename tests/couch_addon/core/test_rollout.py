@@ -1,0 +1,34 @@
+"""The first rollout with the shipped networks: it walks towards the seat, stays finite and rigid."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from couch_addon.core.metrics import bone_length_spread
+from couch_addon.core.nets import load_models
+from couch_addon.core.procedural_chairs import catalogue
+from couch_addon.core.rollout import Scene, rollout
+from couch_addon.core.sensors import MeshField
+from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body
+
+WEIGHTS = Path(__file__).resolve().parents[3] / "couch_addon" / "weights" / "couch_models.npz"
+
+
+def test_rollout_walks_towards_the_seat() -> None:
+    models = load_models(WEIGHTS)
+    chair = catalogue("heldout")[0]
+    v, f, _ = chair.mesh()
+    body = make_body(1.75)
+    goal = np.array([0.0, 0.05, chair.seat_top + PELVIS_SEAT_CLEARANCE_FRACTION * body.height])
+    scene = Scene(MeshField(v, f), np.zeros(4), chair.bounds(), goal, 0.0, np.full((2, 3), np.nan))
+    out = rollout(models, body, scene, np.array([0.5, -3.0]), np.pi, 150)
+    joints = out["joints"]
+    assert np.isfinite(joints).all()
+    assert bone_length_spread(joints) < 1e-6  # FK on the body's own bones
+    start_dist = np.linalg.norm(joints[0, 0, :2] - goal[:2])
+    end_dist = np.linalg.norm(joints[-1, 0, :2] - goal[:2])
+    assert start_dist - end_dist > 1.5  # it walked up to the chair
+    speed = np.linalg.norm(np.diff(joints[:100, 0, :2], axis=0), axis=-1).max() * 30
+    assert speed < 2.5  # walking, not teleporting
