@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from couch_addon.core.skeleton import facing_direction, heading_of, rot_z
+
 FPS = 30
 NUM_JOINTS = 22
 TRAJ_OFFSETS = np.arange(-30, 31, 5)       # 13 keys over [-1, 1] s
@@ -104,19 +106,12 @@ def root_frames(pelvis_pos: np.ndarray, pelvis_rot: np.ndarray) -> tuple[np.ndar
     """Root of each frame: the pelvis projected on the floor (T, 3) and the pelvis heading (T,)."""
     root = pelvis_pos.copy()
     root[..., 2] = 0.0
-    fwd = -pelvis_rot[..., :, 1]  # the pelvis's rotated -Y axis
-    return root, np.arctan2(fwd[..., 0], -fwd[..., 1])
-
-
-def yaw_matrix(yaw: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    o, z = np.ones_like(yaw), np.zeros_like(yaw)
-    return np.stack([c, -s, z, s, c, z, z, z, o], -1).reshape(np.shape(yaw) + (3, 3))
+    return root, heading_of(pelvis_rot)
 
 
 def to_root(points: np.ndarray, root: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """World points (T, ..., 3) into each frame's root frame (root (T, 3), yaw (T,))."""
-    rot = yaw_matrix(yaw)
+    rot = rot_z(yaw)
     extra = points.ndim - 2
     r = rot.reshape(rot.shape[:1] + (1,) * extra + (3, 3))
     o = root.reshape(root.shape[:1] + (1,) * extra + (3,))
@@ -148,7 +143,7 @@ def joint_block(joints: np.ndarray, glob_rot: np.ndarray, root: np.ndarray, yaw:
     j = joints[:, :NUM_JOINTS]
     pos = to_root(j, root, yaw)
     vel = to_root(j - prev_joints[:, :NUM_JOINTS] + root[:, None], root, yaw) * FPS
-    rot = np.einsum("tji,tnjk->tnik", yaw_matrix(yaw), glob_rot[:, :NUM_JOINTS])
+    rot = np.einsum("tji,tnjk->tnik", rot_z(yaw), glob_rot[:, :NUM_JOINTS])
     six = np.concatenate([rot[..., :, 0], rot[..., :, 1]], -1)
     return np.concatenate([pos, six, vel], -1).reshape(len(j), -1)
 
@@ -159,7 +154,7 @@ def trajectory_block(root: np.ndarray, yaw: np.ndarray, action: np.ndarray, fram
     each pivot frame, with the keys' action soft labels."""
     idx = window_indices(len(root), offsets, frames)
     pos = to_root(root[idx], root[frames], yaw[frames])[..., :2]
-    fwd = np.stack([np.sin(yaw[idx]), -np.cos(yaw[idx])], -1)
+    fwd = facing_direction(yaw[idx])
     d = dirs_to_root(fwd, yaw[frames])
     return np.concatenate([pos, d, action[idx]], -1).reshape(len(frames), -1)
 
@@ -170,7 +165,7 @@ def goal_block(root: np.ndarray, yaw: np.ndarray, goal_pos: np.ndarray, goal_dir
     frame), the goal's facing direction and the goal action, for each pivot frame."""
     idx = window_indices(len(root), TRAJ_OFFSETS, frames)
     rel = goal_pos[idx] - root[idx]
-    rel_r = np.einsum("fji,fkj->fki", yaw_matrix(yaw[frames]), rel)
+    rel_r = np.einsum("fji,fkj->fki", rot_z(yaw[frames]), rel)
     d = dirs_to_root(goal_dir[idx], yaw[frames])
     return np.concatenate([rel_r, d, goal_action[idx]], -1).reshape(len(frames), -1)
 
@@ -188,7 +183,7 @@ def control_block(hands: np.ndarray, contacts: np.ndarray, hand_phase: np.ndarra
     is inactive (`active` (T, 2) booleans per hand)."""
     idx = window_indices(len(root), CONTROL_OFFSETS, frames)
     rel = hands[idx] - contacts[None, None]                       # (F, 7, 2, 3)
-    rot = yaw_matrix(yaw[frames])
+    rot = rot_z(yaw[frames])
     rel_r = np.einsum("fji,fkhj->fkhi", rot, rel)
     on = active[frames][:, None, :, None]
     rel_r = np.where(on, np.nan_to_num(rel_r), 0.0)
@@ -203,7 +198,7 @@ def hand_line_block(hands: np.ndarray, contacts: np.ndarray, active: np.ndarray,
     the contact, in the root frame; zero for inactive hands."""
     u = np.linspace(1.0, 0.0, len(CONTROL_OFFSETS))[None, :, None, None]
     rel = (hands[frames] - contacts[None])[:, None] * u             # (F, 7, 2, 3)
-    rel_r = np.einsum("fji,fkhj->fkhi", yaw_matrix(yaw[frames]), rel)
+    rel_r = np.einsum("fji,fkhj->fkhi", rot_z(yaw[frames]), rel)
     rel_r = np.where(active[frames][:, None, :, None], np.nan_to_num(rel_r), 0.0)
     return rel_r.transpose(0, 2, 1, 3).reshape(len(frames), -1)
 
@@ -227,7 +222,7 @@ def goal_root_block(root: np.ndarray, yaw: np.ndarray, goal_pos: np.ndarray, goa
                     frames: np.ndarray) -> np.ndarray:
     """The root's position xy and facing direction in the goal's frame (F, 4)."""
     rel = to_root(root[frames][:, None], goal_pos[frames] * np.array([1, 1, 0]), goal_yaw[frames])[:, 0, :2]
-    fwd = np.stack([np.sin(yaw[frames]), -np.cos(yaw[frames])], -1)[:, None]
+    fwd = facing_direction(yaw[frames])[:, None]
     d = dirs_to_root(fwd, goal_yaw[frames])[:, 0]
     return np.concatenate([rel, d], -1)
 

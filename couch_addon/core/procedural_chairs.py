@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from couch_addon.core.skeleton import rot_z
+
 PART_LABELS = ("seat", "back", "armrest_left", "armrest_right", "leg", "base")
 FAMILIES = ("straight", "armchair", "sofa", "stool")
 _BOX_FACES = np.array([
@@ -130,16 +132,12 @@ class Chair:
 
 def chair_to_world(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Canonical chair frame -> world for a pose (x, y, z, yaw)."""
-    c, s = np.cos(pose[3]), np.sin(pose[3])
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return np.asarray(points) @ rot.T + pose[:3]
+    return np.asarray(points) @ rot_z(pose[3]).T + pose[:3]
 
 
 def world_to_chair(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World -> canonical chair frame for a pose (x, y, z, yaw)."""
-    c, s = np.cos(pose[3]), np.sin(pose[3])
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return (np.asarray(points) - pose[:3]) @ rot
+    return (np.asarray(points) - pose[:3]) @ rot_z(pose[3])
 
 
 # ---------------------------------------------------------------- building

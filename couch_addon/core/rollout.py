@@ -28,11 +28,13 @@ from couch_addon.core.skeleton import (
     NUM_NET_JOINTS,
     PARENTS,
     Body,
+    facing_direction,
     forward_kinematics,
     global_to_local,
     rot_y,
     rot_z,
     sixd_to_matrix,
+    yaw_of_direction,
 )
 
 WINDOW = 61            # frames -30..30 around the pivot (index 30)
@@ -69,16 +71,11 @@ class State:
     control_state: object | None = None
 
 
-def _yaw_rot(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def standing_pose(body: Body, start: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
     """Standing with the arms hanging (the capture's idle pose): world joints (24, 3) and global
     rotations (24, 3, 3) at `start` facing `yaw`."""
     local = np.tile(np.eye(3), (24, 1, 1))
-    local[0] = _yaw_rot(yaw)
+    local[0] = rot_z(yaw)
     for side, sign in (("L", 1.0), ("R", -1.0)):
         local[JOINT_INDEX[f"{side}_Shoulder"]] = rot_y(sign * np.radians(87.0))
         local[JOINT_INDEX[f"{side}_Elbow"]] = rot_z(-sign * np.radians(14.0))
@@ -110,12 +107,12 @@ def _window(st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         yaw[PIVOT_FRAME - k] = st.history_yaw[-1 - k]
         action[PIVOT_FRAME - k] = st.history_action[-1 - k]
     if st.future is not None:
-        rot = _yaw_rot(st.yaw)
+        rot = rot_z(st.yaw)
         for j, off in enumerate(F.FUTURE_OFFSETS):
             key = st.future[j]
             root[PIVOT_FRAME + off] = st.root + rot @ np.array([key[0], key[1], 0.0])
             d = rot[:2, :2] @ key[2:4]
-            yaw[PIVOT_FRAME + off] = np.arctan2(d[0], -d[1])
+            yaw[PIVOT_FRAME + off] = yaw_of_direction(d)
             action[PIVOT_FRAME + off] = key[4:7]
     return root, yaw, action
 
@@ -130,7 +127,7 @@ def posenet_input(st: State, scene: Scene) -> np.ndarray:
     root, yaw, action = _window(st)
     frames = np.array([PIVOT_FRAME])
     goal_pos = np.repeat(scene.goal_pos[None], WINDOW, 0)
-    goal_dir = np.repeat(np.array([[np.sin(scene.goal_yaw), -np.cos(scene.goal_yaw)]]), WINDOW, 0)
+    goal_dir = np.repeat(facing_direction(scene.goal_yaw)[None], WINDOW, 0)
     goal_action = np.repeat(SIT[None], WINDOW, 0)
     control = st.control if st.control is not None else np.zeros(F.CONTROL_SIZE)
     control = _mask_control(control, control_active(st, scene))
@@ -157,10 +154,10 @@ def apply_output(st: State, y: np.ndarray, body: Body) -> State:
     """Move to frame i+1 from PoseNet's output Y_{i+1}."""
     o = F.POSENET_OUTPUT
     delta = y[o.slice("root_delta")]
-    rot_i = _yaw_rot(st.yaw)
+    rot_i = rot_z(st.yaw)
     root = st.root + rot_i @ np.array([delta[0], delta[1], 0.0])
     yaw = st.yaw + float(delta[2])
-    rot = _yaw_rot(yaw)
+    rot = rot_z(yaw)
     j = y[o.slice("J")].reshape(NUM_NET_JOINTS, 12)
     pelvis = j[0, :3] @ rot.T + root
     glob22 = rot @ sixd_to_matrix(j[:, 3:9])

@@ -45,6 +45,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from couch_addon.core.skeleton import rot_z
+
 # ---------------------------------------------------------------- layout (the single place)
 
 CUBOID_RES = 8
@@ -563,7 +565,7 @@ def chair_cuboid_sensor(field: MeshField, chair_pose: np.ndarray, bbox: np.ndarr
     rot, t = _pose_rt(chair_pose)
     pos, yaw, single = _frames(root_pos, root_yaw)
     # Row vectors: chair -> world is c @ rot.T + t, world -> root frame is (w - root) @ Rz(yaw).
-    rz = _rot_z(yaw)
+    rz = rot_z(yaw)
     a = rot.T[None] @ rz                                          # (T, 3, 3)
     b = ((t - pos)[:, None, :] @ rz)                              # (T, 1, 3)
     out = np.empty((len(pos), CUBOID_VOXELS, CUBOID_CHANNELS))
@@ -601,21 +603,13 @@ def ego_cylinder_sensor(field: MeshField, chair_pose: np.ndarray, root_pos: np.n
     near = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) < (bound + step) ** 2)
     for i in range(0, len(near), chunk):
         ids = near[i:i + chunk]
-        m = rot.T @ _rot_z(yaw[ids])                              # root frame -> chair frame, (B, 3, 3)
+        m = rot.T @ rot_z(yaw[ids])                              # root frame -> chair frame, (B, 3, 3)
         pts = m @ cells_t + local_root[ids, :, None]              # (B, 3, 1408)
         pts = pts[0] if len(ids) == 1 else np.moveaxis(pts, 1, 0).reshape(3, -1)
         sd = field._lookup(pts) if field.grid is not None else field.signed_distance_exact(pts.T)
         occ = 1.0 - np.maximum(sd, 0.0) * np.float32(1.0 / step)
         out[ids] = np.maximum(occ, 0.0).reshape(len(ids), CYLINDER_SIZE)
     return out[0] if single else out
-
-
-def _rot_z(yaw: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) rotations about +Z by yaw (T,)."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    m = np.zeros((len(yaw), 3, 3))
-    m[:, 0, 0], m[:, 0, 1], m[:, 1, 0], m[:, 1, 1], m[:, 2, 2] = c, -s, s, c, 1.0
-    return m
 
 
 def sense(field: MeshField, bbox: np.ndarray | None, chair_pose: np.ndarray, root_pos: np.ndarray,

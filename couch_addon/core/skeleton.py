@@ -304,6 +304,12 @@ def facing_direction(yaw: np.ndarray | float) -> np.ndarray:
     return np.stack([np.sin(yaw), -np.cos(yaw)], -1)
 
 
+def yaw_of_direction(direction: np.ndarray) -> np.ndarray:
+    """Yaw whose facing direction is the ground vector (..., 2); inverse of facing_direction."""
+    d = np.asarray(direction, dtype=np.float64)
+    return np.arctan2(d[..., 0], -d[..., 1])
+
+
 def slerp_matrices(r0: np.ndarray, r1: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Spherical interpolation between rotation matrices; t broadcasts over leading dims."""
     q0, q1 = matrix_to_quat(r0), matrix_to_quat(r1)

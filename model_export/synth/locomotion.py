@@ -13,16 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from couch_addon.core.skeleton import facing_direction
+from couch_addon.core.skeleton import facing_direction, yaw_of_direction
 
 FPS = 30
 STANCE_FRACTION = 0.6   # of the gait cycle (two steps), as in normal walking
 SWING_STEPS = 2 * (1 - STANCE_FRACTION)  # swing time in units of one step time
-
-
-def yaw_of_direction(d: np.ndarray) -> np.ndarray:
-    """Yaw whose facing direction is the ground vector d (..., 2); inverse of facing_direction."""
-    return np.arctan2(d[..., 0], -d[..., 1])
 
 
 # ---------------------------------------------------------------- path planning

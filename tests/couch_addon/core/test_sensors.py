@@ -91,7 +91,8 @@ def test_sensors_module_is_numpy_only() -> None:
     tree = ast.parse(Path(S.__file__).read_text())
     names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
-    assert names <= {"__future__", "math", "time", "collections", "numpy"}, names
+    assert not names & {"bpy", "mathutils", "torch", "trimesh", "scipy"}, names
+    assert names <= {"__future__", "math", "time", "collections", "numpy", "couch_addon"}, names
 
 
 # ---------------------------------------------------------------- MeshField
