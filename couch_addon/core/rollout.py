@@ -69,6 +69,7 @@ class State:
     future: np.ndarray | None = None         # (6, 7) predicted future keys in the root frame
     control: np.ndarray | None = None        # (56,) last ControlNet output (C+)
     control_state: object | None = None
+    net_j: np.ndarray | None = None          # (264,) PoseNet's own J_{i} (root frame of i), fed back as X_i's J
 
 
 def standing_pose(body: Body, start: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
@@ -132,8 +133,13 @@ def posenet_input(st: State, scene: Scene) -> np.ndarray:
     control = st.control if st.control is not None else np.zeros(F.CONTROL_SIZE)
     control = _mask_control(control, control_active(st, scene))
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
+    if st.net_j is not None:
+        j_block = st.net_j
+    else:
+        j_block = F.joint_block(st.joints[None], st.glob_rot[None], st.root[None], np.array([st.yaw]),
+                                st.prev_joints[None])[0]
     return np.concatenate([
-        F.joint_block(st.joints[None], st.glob_rot[None], st.root[None], np.array([st.yaw]), st.prev_joints[None])[0],
+        j_block,
         F.trajectory_block(root, yaw, action, frames)[0],
         F.goal_block(root, yaw, goal_pos, goal_dir, goal_action, frames)[0],
         F.phase_block(np.array([st.phase]))[0],
@@ -173,7 +179,7 @@ def apply_output(st: State, y: np.ndarray, body: Body) -> State:
     phase = float(np.clip(phi[0], 0, 1)) if sitting else _walk_phase(phi)
     nxt = State(joints, glob, st.joints, root, yaw, phase, st.history_root[-PIVOT_FRAME:] + [root],
                 st.history_yaw[-PIVOT_FRAME:] + [yaw], st.history_action[-PIVOT_FRAME:] + [future[0, 4:7]],
-                st.history_hand_phase, future, st.control, st.control_state)
+                st.history_hand_phase, future, st.control, st.control_state, y[o.slice("J")].copy())
     return nxt
 
 
@@ -218,10 +224,11 @@ def clip_to_data(models: Models, x: np.ndarray) -> np.ndarray:
 
 
 def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_yaw: float,
-            frames: int) -> dict[str, np.ndarray]:
+            frames: int, state: State | None = None) -> dict[str, np.ndarray]:
     """Synthesise `frames` frames; returns world joints (T, 24, 3), global rotations (T, 22, 3, 3),
-    root (T, 3), yaw (T,), phase (T,), hand phases (T, 2)."""
-    st = standing_state(body, start, start_yaw)
+    root (T, 3), yaw (T,), phase (T,), hand phases (T, 2). `state` (optional) starts from a given
+    state instead of the idle standing pose at `start` (e.g. a captured frame, for checks)."""
+    st = standing_state(body, start, start_yaw) if state is None else state
     out: dict[str, list] = {"joints": [], "glob_rot": [], "root": [], "yaw": [], "phase": [], "hand_phase": []}
     for _ in range(frames):
         if models.controlnet is not None and control_active(st, scene).any():

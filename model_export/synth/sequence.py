@@ -25,7 +25,7 @@ from couch_addon.core.skeleton import (
     rot_x,
     rot_z,
 )
-from model_export.capture_format import ACTION_NAMES, CONTACT_TYPES, FPS, SEATED_STYLES
+from model_export.capture_format import FPS, SEATED_STYLES
 from model_export.synth.locomotion import (
     left_of,
     plan_footsteps,
@@ -37,6 +37,7 @@ from model_export.synth.subjects import SUBJECTS, Subject
 
 J = JOINT_INDEX
 HELDOUT_FRACTION = 0.15
+STANCE_MID = 0.3  # mid-stance of the left foot, as a fraction of the gait cycle after its landing
 ATTEMPTS = 5  # tries at leaning further towards unreachable seat contacts
 HOLD_REACH = 0.93  # a hand holds its contact only while it is within this share of the arm's length
 STAND_UP_RATE = 0.35
@@ -248,14 +249,6 @@ def contacts_for(contact_type: str) -> tuple[str | None, str | None]:
 
 
 # ---------------------------------------------------------------- the story
-
-class Timeline:
-    """Accumulates per-frame control curves over the whole sequence."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self.t = np.arange(n) / FPS
-
 
 def generate(index: int, seed: int) -> dict:
     """Generate sequence `index` of a capture set with `seed`; returns the capture dict."""
@@ -567,7 +560,6 @@ def generate(index: int, seed: int) -> dict:
                      ev, index, seed, contact_type)
 
 
-STANCE_MID = 0.3  # mid-stance of the left foot, as a fraction of the gait cycle after its landing
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -599,8 +591,6 @@ def recline_angle(body: Body, chair: Chair, geo: SitGeometry) -> float:
     """How far back (radians, negative) the trunk can lean before the back touches the backrest."""
     if not chair.has_back:
         return -np.radians(3.0)
-    from couch_addon.core.skeleton import CAPSULES, HEAD_RADIUS_FRACTION  # noqa: F401
-
     angles = np.radians(np.arange(0, -36, -1.5))
     n = len(angles)
     c = _seated_trunk_controls(geo, angles)
@@ -618,7 +608,7 @@ def recline_angle(body: Body, chair: Chair, geo: SitGeometry) -> float:
         if not ok[i]:
             break
         best = angles[i]
-    return float(best) + geo.seated_lean * 0.0
+    return float(best)
 
 
 def _seated_trunk_controls(geo: SitGeometry, lean: np.ndarray) -> Controls:
@@ -726,6 +716,3 @@ def _to_world(plan: Plan, body: Body, local: np.ndarray, joints: np.ndarray, act
         "seed": np.int64(seed), "start_xy_chair": plan.start_xy.astype(np.float32),
     }
 
-
-ACTIONS = ACTION_NAMES
-TYPES = CONTACT_TYPES

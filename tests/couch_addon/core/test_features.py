@@ -38,7 +38,6 @@ def test_blocks_do_not_depend_on_where_the_scene_is() -> None:
     action = np.tile([0.0, 1.0, 0.0], (n, 1))
     goal = np.tile([2.0, 1.0, 0.6], (n, 1))
     goal_dir = np.tile([0.0, -1.0], (n, 1))
-    hands = joints[:, [22, 23]]
     contacts = np.array([[1.5, 0.0, 0.7], [1.2, -0.3, 0.6]])
     active = np.ones((n, 2), bool)
     phase = np.linspace(0, 1, n)
@@ -63,7 +62,6 @@ def test_blocks_do_not_depend_on_where_the_scene_is() -> None:
                    contacts @ m.T + shift)
     np.testing.assert_allclose(moved, ref, atol=1e-9)
     assert np.abs(ref).max() > 0.1  # not trivially zero
-    _ = hands
 
 
 def test_pivot_key_is_the_root_itself() -> None:
