@@ -9,9 +9,20 @@ hold the past trajectory from the history and the future trajectory the network 
 clips it to 4 standard deviations of the training data, runs PoseNet, moves the root by the
 predicted root delta and poses the body by FK of the predicted rotations.
 
-Known, seen in renders of the shipped weights: the character walks up and turns well, but sits
-down short of the seat (pelvis about 0.4 m in front of it, half-way down) and then slides back
-onto it. No seated interaction or stand-up yet, no contact lock.
+Fixed (measured on 4 held-out chairs x 2 starts, 360 frames; pelvis end vs seat goal): the first
+version sat fully in 2 of 8 (mean |dxy| 0.80 m, stalls at phase ~0.5-0.6, pelvis ~0.17 m high);
+now 7 of 8 sit fully (pelvis within 0.04 m of the goal height), mean |dxy| 0.40 m. Two causes:
+- X_i's J was rebuilt from FK of the predicted rotations on the body's bones; FK puts the ankles
+  1-2 cm off the predicted joints, which makes the J velocities 1.1-1.3 sigma off on average (5 sigma
+  at the feet) from the first step, so even a rollout started from a captured state diverged within
+  10 frames. X_i's J is now PoseNet's own J_i (`State.net_j`), FK is only for the output pose.
+- With that, an all-idle start never starts walking (nothing in the data but the future action
+  labels says when); `start_future` seeds the idle -> walk labels as the capture has them.
+Still open: it sits where it turned, 0.3-0.55 m off the goal (often at the seat's front edge),
+because the walk turns without stopping and the sit-down starts at the walk cycle's Phi (~0.9),
+so the pelvis drops in ~3 frames without the capture's ~0.35 m backward motion. Resetting Phi to 0
+there (SIT_PHASE_RESET) or pulling the future keys to the goal (TRAJECTORY_BLEND) was measured
+and made it worse (it then stands still at phase ~0.05). No seated interaction or stand-up yet.
 """
 
 from __future__ import annotations
@@ -37,6 +48,8 @@ from couch_addon.core.skeleton import (
     yaw_of_direction,
 )
 
+SIT_PHASE_MONOTONE = False
+SIT_PHASE_RESET = False
 WINDOW = 61            # frames -30..30 around the pivot (index 30)
 PIVOT_FRAME = 30
 SIT = np.array([0.0, 0.0, 1.0])
@@ -62,6 +75,7 @@ class State:
     root: np.ndarray                 # (3,) on the floor
     yaw: float
     phase: float = 0.0
+    sitting: bool = False            # the phase is the sit-down's 0 -> 1 (else the walk cycle)
     history_root: list[np.ndarray] = field(default_factory=list)
     history_yaw: list[float] = field(default_factory=list)
     history_action: list[np.ndarray] = field(default_factory=list)
@@ -95,7 +109,20 @@ def standing_state(body: Body, start: np.ndarray, yaw: float) -> State:
         st.history_yaw.append(float(yaw))
         st.history_action.append(np.array([1.0, 0.0, 0.0]))
         st.history_hand_phase.append(np.zeros(2))
+    st.future = start_future()
     return st
+
+
+def start_future() -> np.ndarray:
+    """The future keys (6, 7) of the capture's last idle frames before a walk: standing still,
+    facing ahead, the action labels going idle -> walk (as the capture's smoothed labels do about
+    10 frames before walk_start). In the data nothing else tells an idle person when to start, so
+    with the network's own J fed back (no FK noise to kick it) an all-idle window stays idle."""
+    fut = np.zeros((len(F.FUTURE_OFFSETS), F.T_KEY))
+    fut[:, 2:4] = facing_direction(0.0)[:2]
+    walk = np.clip((F.FUTURE_OFFSETS - 5) / 10.0 + 0.25, 0.0, 1.0)
+    fut[:, 4], fut[:, 5] = 1.0 - walk, walk
+    return fut
 
 
 def _window(st: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -175,12 +202,52 @@ def apply_output(st: State, y: np.ndarray, body: Body) -> State:
     glob = glob[:NUM_NET_JOINTS]
     phi = y[o.slice("Phi")]
     future = y[o.slice("T_future")].reshape(len(F.FUTURE_OFFSETS), F.T_KEY)
-    sitting = future[0, 6] > 0.5
-    phase = float(np.clip(phi[0], 0, 1)) if sitting else _walk_phase(phi)
-    nxt = State(joints, glob, st.joints, root, yaw, phase, st.history_root[-PIVOT_FRAME:] + [root],
+    sitting = bool(future[0, 6] > 0.5)
+    if sitting and not st.sitting and SIT_PHASE_RESET:
+        phase = 0.0  # the sit-down starts at 0 (the capture resets it there; the walk cycle's value is no sit phase)
+    elif sitting:
+        phase = max(st.phase, float(np.clip(phi[0], 0, 1))) if SIT_PHASE_MONOTONE else float(np.clip(phi[0], 0, 1))
+    else:
+        phase = _walk_phase(phi)
+    nxt = State(joints, glob, st.joints, root, yaw, phase, sitting, st.history_root[-PIVOT_FRAME:] + [root],
                 st.history_yaw[-PIVOT_FRAME:] + [yaw], st.history_action[-PIVOT_FRAME:] + [future[0, 4:7]],
                 st.history_hand_phase, future, st.control, st.control_state, y[o.slice("J")].copy())
     return nxt
+
+
+PRE_SIT_DISTANCE = 0.35   # m in front of the seat goal where the capture's people turn and start to sit
+BLEND_RADIUS = 1.5        # m from the pre-sit point inside which the future keys are pulled towards it
+TRAJECTORY_BLEND = 0.0    # weight of the pull on the last future key (linear in key index); 0 = off (measured: no gain)
+BLEND_APPROACH = True
+APPROACH_SPEED = 1.0      # m/s of the pulled path
+
+
+def blend_future(st: State, scene: Scene) -> State:
+    """Pull the predicted future keys towards the path the capture takes near the chair (NSM-style
+    trajectory blending): walking, a straight line to the pre-sit point in front of the seat,
+    facing the walk direction and then the chair's facing; sitting, back onto the seat goal, facing
+    the chair's facing. Positions and directions are in the root frame, like the keys."""
+    if st.future is None or TRAJECTORY_BLEND <= 0:
+        return st
+    inv = rot_z(st.yaw).T[:2, :2]
+    face = facing_direction(scene.goal_yaw)[:2]
+    target = scene.goal_pos[:2] if st.sitting else scene.goal_pos[:2] + PRE_SIT_DISTANCE * face
+    rel = target - st.root[:2]
+    dist = float(np.linalg.norm(rel))
+    if not st.sitting and (not BLEND_APPROACH or dist > BLEND_RADIUS):
+        return st
+    fut = st.future.copy()
+    for k, off in enumerate(F.FUTURE_OFFSETS):
+        t = off / F.FPS
+        u = 1.0 if dist < 1e-6 else min(1.0, t * APPROACH_SPEED / dist)
+        pos = inv @ (rel * u)
+        d_world = face if (st.sitting or dist < 0.3) else rel / max(dist, 1e-6)
+        w = TRAJECTORY_BLEND * (k + 1) / len(F.FUTURE_OFFSETS)
+        fut[k, :2] = (1 - w) * fut[k, :2] + w * pos
+        d = (1 - w) * fut[k, 2:4] + w * (inv @ d_world)
+        fut[k, 2:4] = d / max(float(np.linalg.norm(d)), 1e-6)
+    st.future = fut
+    return st
 
 
 def _walk_phase(phi: np.ndarray) -> float:
@@ -236,7 +303,7 @@ def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_y
         else:
             st.history_hand_phase = st.history_hand_phase[-PIVOT_FRAME:] + [np.zeros(2)]
         y = models.posenet(clip_to_data(models, posenet_input(st, scene)))
-        st = apply_output(st, y, body)
+        st = blend_future(apply_output(st, y, body), scene)
         for k, v in (("joints", st.joints), ("glob_rot", st.glob_rot), ("root", st.root), ("yaw", st.yaw),
                      ("phase", st.phase), ("hand_phase", st.history_hand_phase[-1])):
             out[k].append(v)
