@@ -222,17 +222,17 @@ def auto_labels(joints: np.ndarray, fps: float, height: float,
                 distance_fn: Callable[[np.ndarray], np.ndarray] | None = None,
                 seat_fn: Callable[[np.ndarray], np.ndarray] | None = None,
                 contacts: np.ndarray | None = None, floor_z: float = 0.0,
-                walk_phase_zero: str = "left") -> dict:
+                walk_phase_zero: str = "first") -> dict:
     """Every per-frame label of the capture schema, from world joints (T, 24|22, 3), Z up, metres.
 
     Shared by the synthetic generator's checks and the real-capture importer, so both label alike:
     contacts by `contact_labels`; sits from the pelvis height (`detect_sits`; `seat_fn` maps world
     points (T, 3) to the height of the seat surface under them, NaN where there is none); walking
     where a standing body steps (a foot leaves the floor) or its pelvis moves faster than WALK_SPEED;
-    the walk phase from the feet's landings (left landing 0, right 0.5); hand phases from the approach
-    to each detected hand contact (`walk_phase_zero="first"`: the first landing of each bout is 0,
-    whichever foot, which is what the synthetic generator writes). `contacts` (2, 3) are world palm targets (NaN for none); without
-    `distance_fn` a palm on its target counts as a contact.
+    the walk phase from the feet's landings, 0.5 a step, 0 at the first landing of each walk whichever
+    foot (the schema-v1 convention the synthetic generator writes; `walk_phase_zero="left"` puts 0 at
+    left-foot landings instead); hand phases from the approach to each detected hand contact. `contacts` (2, 3) are world palm
+    targets (NaN for none); without `distance_fn` a palm on its target counts as a contact.
 
     Returns {"action" (T, 3), "phase" (T,), "hand_phase" (T, 2), "contact_labels" (T, 5) uint8,
     "events" {name: frame}, "sits" (list of detect_sits dicts), "walk_bouts" [(start, end)],
