@@ -231,8 +231,9 @@ def auto_labels(joints: np.ndarray, fps: float, height: float,
     where a standing body steps (a foot leaves the floor) or its pelvis moves faster than WALK_SPEED;
     the walk phase from the feet's landings, 0.5 a step, 0 at the first landing of each walk whichever
     foot (the schema-v1 convention the synthetic generator writes; `walk_phase_zero="left"` puts 0 at
-    left-foot landings instead); hand phases from the approach to each detected hand contact. `contacts` (2, 3) are world palm
-    targets (NaN for none); without `distance_fn` a palm on its target counts as a contact.
+    left-foot landings instead); hand phases from the approach to each detected hand contact.
+    `contacts` (2, 3) are world palm targets (NaN for none); without `distance_fn` a palm on its
+    target counts as a contact.
 
     Returns {"action" (T, 3), "phase" (T,), "hand_phase" (T, 2), "contact_labels" (T, 5) uint8,
     "events" {name: frame}, "sits" (list of detect_sits dicts), "walk_bouts" [(start, end)],
