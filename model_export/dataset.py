@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from couch_addon.core import features as F
 from couch_addon.core import sensors
-from couch_addon.core.procedural_chairs import Chair, chair_by_id, chair_to_world, world_to_chair
+from couch_addon.core.procedural_chairs import Chair, chair_by_id, world_to_chair
 from couch_addon.core.skeleton import JOINT_INDEX, facing_direction, forward_kinematics, quat_to_matrix
 from model_export.capture_format import events, load_sequence, read_index
 
@@ -36,10 +36,22 @@ CONTROL_STRIDE = 20
 
 
 @lru_cache(maxsize=64)
-def chair_field(chair_id: str) -> tuple[Chair, sensors.MeshField]:
-    chair = chair_by_id(chair_id)
-    v, f, _ = chair.mesh()
-    return chair, sensors.MeshField(v, f)
+def chair_field(chair_id: str, folder: str | None = None) -> tuple[np.ndarray, sensors.MeshField]:
+    """The chair's bounds (2, 3) in its canonical frame and its distance field: a catalogue chair
+    by id, otherwise the mesh the capture folder holds in ``chairs/<id>.npz`` (imported takes)."""
+    try:
+        chair: Chair | None = chair_by_id(chair_id)
+    except (KeyError, ValueError):
+        chair = None
+    if chair is not None:
+        v, f, _ = chair.mesh()
+        return chair.bounds(), sensors.MeshField(v, f)
+    path = Path(folder or ".") / "chairs" / f"{chair_id}.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"chair {chair_id!r} is neither in the catalogue nor at {path}")
+    with np.load(path) as mesh:
+        v, f = mesh["vertices"].astype(np.float64), mesh["faces"].astype(np.int64)
+    return np.stack([v.min(0), v.max(0)]), sensors.MeshField(v, f)
 
 
 def goal_arrays(seq: dict[str, Any], root: np.ndarray, yaw: np.ndarray) -> dict[str, np.ndarray]:
@@ -60,7 +72,7 @@ def goal_arrays(seq: dict[str, Any], root: np.ndarray, yaw: np.ndarray) -> dict[
             "sitting_goal": np.arange(n) < stand}
 
 
-def sequence_features(seq: dict[str, Any], stride: int = 1) -> dict[str, np.ndarray]:
+def sequence_features(seq: dict[str, Any], stride: int = 1, folder: str | None = None) -> dict[str, np.ndarray]:
     """All training arrays of one capture sequence."""
     local = quat_to_matrix(seq["local_rot"].astype(np.float64))
     glob_rot, joints = forward_kinematics(local, seq["root_pos"].astype(np.float64),
@@ -68,7 +80,7 @@ def sequence_features(seq: dict[str, Any], stride: int = 1) -> dict[str, np.ndar
     n = len(joints)
     root, yaw = F.root_frames(joints[:, 0], glob_rot[:, 0])
     goal = goal_arrays(seq, root, yaw)
-    chair, field = chair_field(str(seq["chair_id"]))
+    bounds, field = chair_field(str(seq["chair_id"]), folder)
     pose = seq["chair_pose"].astype(np.float64)
     hands = joints[:, HANDS]
     contacts = np.nan_to_num(seq["contact_points"].astype(np.float64))
@@ -81,7 +93,7 @@ def sequence_features(seq: dict[str, Any], stride: int = 1) -> dict[str, np.ndar
 
     frames = np.arange(1, n - 1, stride)
     nxt = frames + 1
-    cuboid, cylinder = sensors_for(chair, field, pose, root[frames], yaw[frames])
+    cuboid, cylinder = sensors.sense(field, bounds, pose, root[frames], yaw[frames])
     x = np.concatenate([
         F.joint_block(joints[frames], glob_rot[frames], root[frames], yaw[frames], prev[frames]),
         F.trajectory_block(root, yaw, action, frames),
@@ -132,8 +144,7 @@ def contactnet_samples(folder: str | Path, mirror: bool = True) -> dict[str, np.
             continue
         seq = load_sequence(Path(folder) / entry["file"])
         mask = seq["contact_mask"].astype(bool)
-        chair, field = chair_field(str(seq["chair_id"]))
-        bounds = chair_bounds(chair)
+        bounds, field = chair_field(str(seq["chair_id"]), str(folder))
         occ = sensors.chair_occupancy(field, bounds)
         c = world_to_chair(np.nan_to_num(seq["contact_points"].astype(np.float64)), seq["chair_pose"])
         split = split_of(entry)
@@ -148,16 +159,6 @@ def contactnet_samples(folder: str | Path, mirror: bool = True) -> dict[str, np.
     return {k: np.stack(v).astype(np.float32) for k, v in out.items()}
 
 
-def sensors_for(chair: Chair, field: sensors.MeshField, pose: np.ndarray, root: np.ndarray,
-                yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """I and E for frames of one sequence (root (F, 3), yaw (F,)) around a posed chair."""
-    return sensors.sense(field, chair_bounds(chair), pose, root, yaw)
-
-
-def chair_bounds(chair: Chair) -> np.ndarray:
-    return chair.bounds()
-
-
 def split_of(entry: dict[str, Any]) -> str:
     """Validation: held-out chairs, and every tenth training sequence."""
     if entry["chair_id"].startswith("heldout"):
@@ -168,7 +169,7 @@ def split_of(entry: dict[str, Any]) -> str:
 def _one(args: tuple[str, str, int]) -> tuple[str, dict[str, np.ndarray]]:
     folder, name, stride = args
     seq = load_sequence(Path(folder) / name)
-    return name, sequence_features(seq, stride)
+    return name, sequence_features(seq, stride, folder)
 
 
 def build(folder: str | Path, stride: int = 3, workers: int | None = None, progress: bool = True,
@@ -207,5 +208,3 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-
-__all__ = ["build", "sequence_features", "chair_to_world"]

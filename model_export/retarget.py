@@ -57,10 +57,16 @@ MIXAMO_MAP: dict[str, str] = {
 }
 LAFAN_MAP: dict[str, str] = {**{k: v for k, v in MIXAMO_MAP.items() if not k.endswith("_Hand")},
                              "L_Foot": "LeftToe", "R_Foot": "RightToe"}
+# Anatomical names (MotionBuilder / mocap-bank style: LeftHip, LeftKnee, Chest, LeftCollar, ...).
+ANATOMICAL_MAP: dict[str, str] = {
+    "Pelvis": "Hips", "Spine1": "Chest", "Spine3": "Chest2", "Neck": "Neck", "Head": "Head",
+    **{f"{p}{s}": f"{q}{s}" for p, q in _LR for s in ("Hip", "Knee", "Ankle", "Collar", "Shoulder", "Elbow", "Wrist")},
+    **{f"{p}Foot": f"{q}Toe" for p, q in _LR},
+}
 NAME_MAPS: dict[str, dict[str, str]] = {
     "smpl": {n: n for n in JOINT_NAMES},
     "smplx": {JOINT_NAMES[i]: n for i, n in enumerate(SMPLX_NAMES)},
-    "cmu": CMU_MAP, "mixamo": MIXAMO_MAP, "lafan": LAFAN_MAP,
+    "cmu": CMU_MAP, "mixamo": MIXAMO_MAP, "lafan": LAFAN_MAP, "anatomical": ANATOMICAL_MAP,
 }
 # Without these a take cannot be retargeted; every other joint can be placed from its neighbours.
 REQUIRED = ("Pelvis", "L_Hip", "R_Hip", "L_Knee", "R_Knee", "L_Ankle", "R_Ankle", "Head", "L_Shoulder",

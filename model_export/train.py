@@ -55,14 +55,35 @@ def norm_stats(x: np.ndarray, axis: tuple[int, ...] = (0,), floor: float = 1e-3)
     return mean.astype(np.float32), std.astype(np.float32)
 
 
-def load_features(capture: str | Path, out: Path, stride: int, limit: int | None = None) -> dict[str, np.ndarray]:
-    path = out / "features.npz"
+def mix_in(data: dict[str, np.ndarray], extra: dict[str, np.ndarray], weight: float, seed: int = 0,
+           ) -> dict[str, np.ndarray]:
+    """Add another capture's training samples (real takes) with a weight: each sample appears
+    `weight` times on average (whole repeats plus a seeded random share). Validation stays as is."""
+    out = dict(data)
+    for key, arr in extra.items():
+        if not key.startswith("train_") or key not in data:
+            continue
+        reps = int(np.floor(weight))
+        parts = [arr] * reps
+        frac = weight - reps
+        if frac > 0 and len(arr):
+            # Seeded by the sample count, so arrays of one dataset (same count) keep the same samples.
+            keep = np.random.default_rng([seed, len(arr)]).random(len(arr)) < frac
+            parts.append(arr[keep])
+        if parts:
+            out[key] = np.concatenate([data[key], *parts])
+    return out
+
+
+def load_features(capture: str | Path, out: Path, stride: int, limit: int | None = None,
+                  name: str = "features") -> dict[str, np.ndarray]:
+    path = out / f"{name}.npz"
     if path.exists():
         with np.load(path) as data:
             return {k: data[k] for k in data.files}
     arrays = build(capture, stride=stride, limit=limit)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "features.tmp.npz"
+    tmp = out / f"{name}.tmp.npz"
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
     return arrays
@@ -173,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--batch-size", type=int, default=None)
     ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--real", default=None, help="capture folder of imported real takes to mix in")
+    ap.add_argument("--real-weight", type=float, default=1.0, help="how often each real sample is seen")
     ap.add_argument("--tiny", action="store_true", help="small networks, few epochs")
     ap.add_argument("--float16", action="store_true", help="store exported weights as float16")
     ap.add_argument("--ship", action="store_true", help=f"copy the export to {SHIPPED}")
@@ -185,6 +208,13 @@ def main(argv: list[str] | None = None) -> int:
         data.update(load_features(args.capture, out, args.stride, args.limit))
     if "contactnet" in nets:
         data.update(contactnet_samples(args.capture))
+    if args.real:
+        real: dict[str, np.ndarray] = {}
+        if set(nets) - {"contactnet"}:
+            real.update(load_features(args.real, out, args.stride, name="features_real"))
+        if "contactnet" in nets:
+            real.update(contactnet_samples(args.real, mirror=False))
+        data = mix_in(data, real, args.real_weight, args.seed)
     overrides = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr}
     rank = int(os.environ.get("RANK", "0"))
     for net in nets:

@@ -88,3 +88,19 @@ def test_train_cli_tiny_end_to_end(capture: Path, tmp_path: Path) -> None:
     # Resuming a finished run trains nothing more and keeps the export loadable.
     assert train_main(["contactnet", "--capture", str(capture), "--out", str(out), "--tiny", "--no-progress"]) == 0
     assert load_models(out / "couch_models.npz").contactnet is not None
+
+
+def test_mix_in_weights_real_samples() -> None:
+    """Real takes mix into the training set by weight; aligned arrays stay aligned, validation untouched."""
+    from model_export.train import mix_in
+
+    data = {"train_posenet_x": np.zeros((10, 2)), "train_posenet_y": np.zeros((10, 1)), "val_posenet_x": np.zeros((3, 2))}
+    real = {"train_posenet_x": np.arange(40.0).reshape(20, 2), "train_posenet_y": np.arange(20.0)[:, None],
+            "val_posenet_x": np.ones((5, 2))}
+    mixed = mix_in(data, real, 2.5, seed=1)
+    n = len(mixed["train_posenet_x"])
+    assert n == len(mixed["train_posenet_y"])
+    assert 10 + 40 < n < 10 + 60  # two full copies plus about half
+    np.testing.assert_array_equal(mixed["train_posenet_x"][10:, 0] / 2, mixed["train_posenet_y"][10:, 0])
+    assert mixed["val_posenet_x"].shape == (3, 2)
+    assert len(mix_in(data, real, 0.0)["train_posenet_x"]) == 10
