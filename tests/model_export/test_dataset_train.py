@@ -94,7 +94,8 @@ def test_mix_in_weights_real_samples() -> None:
     """Real takes mix into the training set by weight; aligned arrays stay aligned, validation untouched."""
     from model_export.train import mix_in
 
-    data = {"train_posenet_x": np.zeros((10, 2)), "train_posenet_y": np.zeros((10, 1)), "val_posenet_x": np.zeros((3, 2))}
+    data = {"train_posenet_x": np.zeros((10, 2)), "train_posenet_y": np.zeros((10, 1)),
+            "val_posenet_x": np.zeros((3, 2))}
     real = {"train_posenet_x": np.arange(40.0).reshape(20, 2), "train_posenet_y": np.arange(20.0)[:, None],
             "val_posenet_x": np.ones((5, 2))}
     mixed = mix_in(data, real, 2.5, seed=1)
