@@ -48,6 +48,13 @@ def load_amass(path: str | Path, height: float = 1.70, world_up: str = "z", floo
         trans = np.asarray(data["trans"], dtype=np.float64)
         fps_key = next((k for k in FPS_KEYS if k in keys), None)
         fps = float(data[fps_key]) if fps_key else float(FPS)
+    return smpl_take(poses, trans, fps, height, world_up, floor, str(path))
+
+
+def smpl_take(poses: np.ndarray, trans: np.ndarray, fps: float, height: float = 1.70, world_up: str = "z",
+              floor: bool = True, path: str = "<arrays>") -> Retargeted:
+    """SMPL / SMPL-H axis-angle poses (T, 3k) and translations (T, 3) as a 30 fps take on the
+    project's skeleton; `world_up` says which axis of the source world points up ("z", "y", "-y")."""
     if poses.ndim != 2 or poses.shape[1] < 3 * NUM_NET_JOINTS or poses.shape[1] % 3:
         raise AmassError(f"{path}: poses must be (T, 3k) with k >= 22 joints, got {poses.shape}")
     if trans.shape != (len(poses), 3):
@@ -63,10 +70,12 @@ def load_amass(path: str | Path, height: float = 1.70, world_up: str = "z", floo
     pelvis = trans + SMPL_PELVIS_REST
     if world_up == "z":  # AMASS: the root orientation maps the Y-up body into a Z-up world
         local[:, 0] = rot[:, 0] @ a.T
-    elif world_up == "y":
-        pelvis = pelvis @ a.T
+    elif world_up in ("y", "-y"):  # a Y-up (or camera-style Y-down) world turned Z up
+        w = a if world_up == "y" else a @ np.diag([1.0, -1.0, -1.0])
+        pelvis = pelvis @ w.T
+        local[:, 0] = w @ rot[:, 0] @ a.T
     else:
-        raise AmassError(f"world_up must be 'z' or 'y', got {world_up!r}")
+        raise AmassError(f"world_up must be 'z', 'y' or '-y', got {world_up!r}")
     pelvis, local = resample(pelvis, local, fps)
     body = make_body(height)
     _, joints = forward_kinematics(local, pelvis, body.offsets)

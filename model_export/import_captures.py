@@ -28,6 +28,7 @@ from couch_addon.core.procedural_chairs import world_to_chair
 from model_export.amass import AmassError, load_amass
 from model_export.bvh import BvhError
 from model_export.capture_format import FPS, save_sequence, write_index, write_npz
+from model_export.couch_release import CouchReleaseError, is_couch_sequence, load_couch_sequence
 from model_export.fit_chair import chair_distance_fn, fit_chair, mesh_distance_fn, seated_frames
 from model_export.retarget import Retargeted, RetargetError, load_name_maps, retarget_bvh
 
@@ -60,13 +61,18 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(verts), np.array(faces, np.int64)
 
 
-def load_take(path: Path, name_map: Path | None, height: float) -> Retargeted:
-    """A BVH or AMASS npz take on the SMPL body, 30 fps."""
+def load_take(path: Path, name_map: Path | None, height: float, objects_dir: Path | None = None,
+              allow_pickle: bool = False) -> tuple[Retargeted, tuple[np.ndarray, np.ndarray] | None]:
+    """A BVH, AMASS npz or COUCH-layout sequence folder on the SMPL body at 30 fps, and the chair
+    mesh in world coordinates when the take comes with one (COUCH objects)."""
     try:
+        if path.is_dir():
+            return load_couch_sequence(path, objects_dir, height, allow_pickle)
         if path.suffix.lower() == ".bvh":
-            return retarget_bvh(path, name_map)
-        return load_amass(path, height=height)
-    except (BvhError, RetargetError, AmassError, OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
+            return retarget_bvh(path, name_map), None
+        return load_amass(path, height=height), None
+    except (BvhError, RetargetError, AmassError, CouchReleaseError, OSError, KeyError, ValueError,
+            zipfile.BadZipFile) as exc:
         raise TakeRejected(f"cannot read: {exc}") from exc
 
 
@@ -83,9 +89,10 @@ def contact_type_of(points: np.ndarray, mask: np.ndarray, seat_top: float) -> st
 
 
 def import_take(path: Path, index: int, name_map: Path | None = None, height: float = 1.70,
-                family: str = "straight") -> tuple[dict[str, Any], dict[str, Any], dict[str, np.ndarray]]:
+                family: str = "straight", objects_dir: Path | None = None, allow_pickle: bool = False,
+                ) -> tuple[dict[str, Any], dict[str, Any], dict[str, np.ndarray]]:
     """(capture dict, summary, chair mesh arrays) of one take; raises TakeRejected."""
-    take = load_take(path, name_map, height)
+    take, world_mesh = load_take(path, name_map, height, objects_dir, allow_pickle)
     t = len(take.joints)
     if t < MIN_SECONDS * FPS:
         raise TakeRejected(f"too short ({t} frames at {FPS} fps, need {MIN_SECONDS:g} s)")
@@ -93,7 +100,14 @@ def import_take(path: Path, index: int, name_map: Path | None = None, height: fl
     if not first["sits"]:
         raise TakeRejected("no sit found (the pelvis never drops to a seated height and stays there)")
     sidecar = path.with_name(path.stem + ".chair.json")
-    if sidecar.is_file():
+    if world_mesh is not None:  # a scanned chair placed in the take's world (COUCH release)
+        verts, faces = world_mesh
+        pose = np.zeros(4)
+        dist = mesh_distance_fn(verts, faces, pose)
+        chair_id, chair_family = f"scan_{path.name}", "scanned"
+        labels_ = np.zeros(len(faces), np.int8)
+        seat_top = float(np.median(take.joints[seated_frames(first["sits"], t), 0, 2])) - 0.085 * take.height
+    elif sidecar.is_file():
         doc = json.loads(sidecar.read_text())
         mesh_path = (sidecar.parent / doc["mesh"]).resolve()
         verts, faces = read_mesh(mesh_path)
@@ -139,14 +153,16 @@ def import_take(path: Path, index: int, name_map: Path | None = None, height: fl
     }
     hand_counts = [len(h) for h in lab["hand_holds"]]
     summary = {"source": path.name, "frames": t, "sits": len(sits), "hand_contacts": hand_counts,
-               "chair": "given" if sidecar.is_file() else "fitted", "height_m": round(take.height, 3), **take.info}
+               "chair": "scanned" if world_mesh is not None else ("given" if sidecar.is_file() else "fitted"),
+               "height_m": round(take.height, 3), **take.info}
     mesh = {"vertices": verts.astype(np.float32), "faces": faces.astype(np.int32),
             "face_labels": labels_.astype(np.int8)}
     return seq, summary, mesh
 
 
 def import_folder(src: str | Path, out: str | Path, name_map: str | Path | None = None, height: float = 1.70,
-                  family: str = "straight") -> dict[str, Any]:
+                  family: str = "straight", objects_dir: str | Path | None = None,
+                  allow_pickle: bool = False) -> dict[str, Any]:
     """Import every .bvh / .npz in `src` into a capture folder `out`; returns the report."""
     src, out = Path(src), Path(out)
     if name_map is not None:
@@ -160,13 +176,15 @@ def import_folder(src: str | Path, out: str | Path, name_map: str | Path | None 
             raise TakeRejected(f"{side}: a chair sidecar holds {{'mesh': file, 'pose': [x, y, z, yaw]}} "
                                f"({exc})") from exc
     files = sorted(p for p in src.iterdir()
-                   if p.suffix.lower() in (".bvh", ".npz") and p.is_file() and p.resolve() not in meshes)
+                   if (p.suffix.lower() in (".bvh", ".npz") and p.is_file() and p.resolve() not in meshes)
+                   or is_couch_sequence(p))
     out.mkdir(parents=True, exist_ok=True)
     (out / "chairs").mkdir(exist_ok=True)
     entries, imported, rejected = [], [], []
     for path in files:
         try:
-            seq, summary, mesh = import_take(path, len(entries), Path(name_map) if name_map else None, height, family)
+            seq, summary, mesh = import_take(path, len(entries), Path(name_map) if name_map else None, height, family,
+                                             Path(objects_dir) if objects_dir else None, allow_pickle)
         except TakeRejected as exc:
             rejected.append({"source": path.name, "reason": str(exc)})
             continue
@@ -210,17 +228,22 @@ def format_report(report: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model_export.import_captures", description=__doc__.splitlines()[0])
-    ap.add_argument("src", type=Path, help="folder of .bvh and AMASS-style .npz takes")
+    ap.add_argument("src", type=Path, help="folder of .bvh / AMASS-style .npz takes and COUCH-layout sequence folders")
     ap.add_argument("--out", type=Path, required=True, help="capture folder to write (created)")
     ap.add_argument("--name-map", type=Path, default=None,
                     help='JSON {"map name": {"SMPL joint": "source joint"}} added to the built-in maps')
     ap.add_argument("--height", type=float, default=1.70, help="body height (m) for npz takes (default 1.70)")
     ap.add_argument("--family", default="straight", help="procedural family of fitted chairs")
+    ap.add_argument("--objects", type=Path, default=None,
+                    help="COUCH release objects folder (<name>/<name>.obj), for sequences with a scanned chair")
+    ap.add_argument("--allow-pickle", action="store_true",
+                    help="read per-frame .pkl fits of COUCH sequences (pickle can run code: trusted files only)")
     args = ap.parse_args(argv)
     if not args.src.is_dir():
         ap.error(f"{args.src} is not a folder")
     try:
-        report = import_folder(args.src, args.out, args.name_map, args.height, args.family)
+        report = import_folder(args.src, args.out, args.name_map, args.height, args.family, args.objects,
+                               args.allow_pickle)
     except (RetargetError, TakeRejected, OSError, json.JSONDecodeError) as exc:
         print(f"{ap.prog}: error: {exc}", file=sys.stderr)
         return 1
