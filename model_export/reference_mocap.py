@@ -16,20 +16,14 @@ from typing import Any
 import numpy as np
 
 from model_export.bvh import read_bvh, take_to_zup
+from model_export.retarget import CMU_MAP
 
 REFERENCE_FILE = "cmu_143_18_30fps.bvh"
 CMU_UNIT_M = 0.056444  # metres per CMU BVH unit (README of the reference folder)
 ENV_VAR = "COUCH_REFERENCE_MOCAP"
 
-# SMPL joint name -> CMU (cgspeed) joint whose position it corresponds to. CMU's "Neck" sits at
-# Spine1 (zero offset), so the base of the neck between the shoulders is "Neck1".
-CMU_TO_SMPL: dict[str, str] = {
-    "Pelvis": "Hips", "L_Hip": "LeftUpLeg", "R_Hip": "RightUpLeg", "Spine1": "Spine",
-    "L_Knee": "LeftLeg", "R_Knee": "RightLeg", "L_Ankle": "LeftFoot", "R_Ankle": "RightFoot",
-    "Spine3": "Spine1", "L_Foot": "LeftToeBase", "R_Foot": "RightToeBase", "Neck": "Neck1",
-    "Head": "Head", "L_Shoulder": "LeftArm", "R_Shoulder": "RightArm", "L_Elbow": "LeftForeArm",
-    "R_Elbow": "RightForeArm", "L_Wrist": "LeftHand", "R_Wrist": "RightHand",
-}
+# SMPL joint name -> CMU (cgspeed) joint, the importer's CMU name map (one map for both).
+CMU_TO_SMPL: dict[str, str] = CMU_MAP
 
 
 def reference_dir() -> Path:

@@ -42,6 +42,8 @@ N = len(JOINT_NAMES)
 
 # SMPL joint -> source joint, per skeleton convention. Joints left out are placed from neighbours.
 _LR = (("L_", "Left"), ("R_", "Right"))
+# CMU (cgspeed conversion): CMU's "Neck" sits at Spine1 (zero offset), so the base of the neck
+# between the shoulders is "Neck1".
 CMU_MAP: dict[str, str] = {
     "Pelvis": "Hips", "L_Hip": "LeftUpLeg", "R_Hip": "RightUpLeg", "Spine1": "Spine",
     "L_Knee": "LeftLeg", "R_Knee": "RightLeg", "L_Ankle": "LeftFoot", "R_Ankle": "RightFoot",
