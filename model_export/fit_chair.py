@@ -13,6 +13,7 @@ from dataclasses import replace
 import numpy as np
 
 from couch_addon.core.procedural_chairs import Chair, ChairSpec, build_chair, chair_to_world, world_to_chair
+from couch_addon.core.sensors import MeshField, posed_sdf
 from couch_addon.core.skeleton import JOINT_INDEX, PELVIS_SEAT_CLEARANCE_FRACTION, yaw_of_direction
 
 J = JOINT_INDEX
@@ -76,30 +77,7 @@ def chair_distance_fn(chair: Chair, pose: np.ndarray):
     return lambda p: chair.sdf(world_to_chair(p, pose))
 
 
-def mesh_distance_fn(vertices: np.ndarray, faces: np.ndarray, pose: np.ndarray, spacing: float = 0.01):
-    """World points -> (unsigned) distance to a posed triangle mesh, from surface samples `spacing`
-    apart: numpy only, accurate to about half the spacing, enough for 2 cm contact thresholds."""
-    v = np.asarray(vertices, dtype=np.float64)
-    tri = v[np.asarray(faces, dtype=np.int64)]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
-    rng = np.random.default_rng(0)
-    counts = np.maximum(1, np.ceil(area / spacing**2).astype(int))
-    fid = np.repeat(np.arange(len(tri)), counts)
-    r1, r2 = rng.random(len(fid)), rng.random(len(fid))
-    flip = r1 + r2 > 1
-    r1, r2 = np.where(flip, 1 - r1, r1), np.where(flip, 1 - r2, r2)
-    t = tri[fid]
-    samples = t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
-    samples = np.concatenate([samples, v])
-    samples_w = chair_to_world(samples, pose)
-
-    def dist(points: np.ndarray) -> np.ndarray:
-        p = np.asarray(points, dtype=np.float64)
-        flat = p.reshape(-1, 3)
-        out = np.empty(len(flat))
-        for i in range(0, len(flat), 256):
-            d2 = ((flat[i:i + 256, None, :] - samples_w[None]) ** 2).sum(-1)
-            out[i:i + 256] = np.sqrt(d2.min(-1))
-        return out.reshape(p.shape[:-1])
-
-    return dist
+def mesh_distance_fn(vertices: np.ndarray, faces: np.ndarray, pose: np.ndarray):
+    """World points -> signed distance to a posed triangle mesh (a user's or a scanned chair), by
+    the same `MeshField` the sensors use, so real and synthetic chairs are measured alike."""
+    return posed_sdf(MeshField(np.asarray(vertices, np.float64), np.asarray(faces, np.int64)), pose)

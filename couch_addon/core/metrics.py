@@ -10,7 +10,14 @@ from collections.abc import Callable
 
 import numpy as np
 
-from couch_addon.core.skeleton import CAPSULES, HEAD_RADIUS_FRACTION, JOINT_INDEX, PARENTS, quat_to_axis_angle
+from couch_addon.core.skeleton import (
+    CAPSULES,
+    HEAD_RADIUS_FRACTION,
+    JOINT_INDEX,
+    JOINT_NAMES,
+    PARENTS,
+    quat_to_axis_angle,
+)
 
 Sdf = Callable[[np.ndarray], np.ndarray]
 FOOT_JOINTS = (JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"])
@@ -117,8 +124,6 @@ def bone_length_spread(joints: np.ndarray) -> float:
 def joint_angle_violations(local_quat: np.ndarray) -> dict[str, float]:
     """Per joint, the largest rotation angle (deg) beyond its limit over the sequence (0 = inside)."""
     angles = np.degrees(np.linalg.norm(quat_to_axis_angle(local_quat), axis=-1)).max(0)
-    from couch_addon.core.skeleton import JOINT_NAMES
-
     return {n: float(max(0.0, angles[i] - JOINT_LIMITS_DEG[n])) for i, n in enumerate(JOINT_NAMES)}
 
 

@@ -21,7 +21,7 @@ now 7 of 8 sit fully (pelvis within 0.04 m of the goal height), mean |dxy| 0.40 
 Still open: it sits where it turned, 0.3-0.55 m off the goal (often at the seat's front edge),
 because the walk turns without stopping and the sit-down starts at the walk cycle's Phi (~0.9),
 so the pelvis drops in ~3 frames without the capture's ~0.35 m backward motion. Resetting Phi to 0
-there (SIT_PHASE_RESET) or pulling the future keys to the goal (TRAJECTORY_BLEND) was measured
+there or pulling the future keys to the goal (NSM-style blending) was measured
 and made it worse (it then stands still at phase ~0.05). No seated interaction or stand-up yet.
 """
 
@@ -48,8 +48,6 @@ from couch_addon.core.skeleton import (
     yaw_of_direction,
 )
 
-SIT_PHASE_MONOTONE = False
-SIT_PHASE_RESET = False
 WINDOW = 61            # frames -30..30 around the pivot (index 30)
 PIVOT_FRAME = 30
 SIT = np.array([0.0, 0.0, 1.0])
@@ -203,51 +201,11 @@ def apply_output(st: State, y: np.ndarray, body: Body) -> State:
     phi = y[o.slice("Phi")]
     future = y[o.slice("T_future")].reshape(len(F.FUTURE_OFFSETS), F.T_KEY)
     sitting = bool(future[0, 6] > 0.5)
-    if sitting and not st.sitting and SIT_PHASE_RESET:
-        phase = 0.0  # the sit-down starts at 0 (the capture resets it there; the walk cycle's value is no sit phase)
-    elif sitting:
-        phase = max(st.phase, float(np.clip(phi[0], 0, 1))) if SIT_PHASE_MONOTONE else float(np.clip(phi[0], 0, 1))
-    else:
-        phase = _walk_phase(phi)
+    phase = float(np.clip(phi[0], 0, 1)) if sitting else _walk_phase(phi)
     nxt = State(joints, glob, st.joints, root, yaw, phase, sitting, st.history_root[-PIVOT_FRAME:] + [root],
                 st.history_yaw[-PIVOT_FRAME:] + [yaw], st.history_action[-PIVOT_FRAME:] + [future[0, 4:7]],
                 st.history_hand_phase, future, st.control, st.control_state, y[o.slice("J")].copy())
     return nxt
-
-
-PRE_SIT_DISTANCE = 0.35   # m in front of the seat goal where the capture's people turn and start to sit
-BLEND_RADIUS = 1.5        # m from the pre-sit point inside which the future keys are pulled towards it
-TRAJECTORY_BLEND = 0.0    # weight of the pull on the last future key (linear in key index); 0 = off (measured: no gain)
-BLEND_APPROACH = True
-APPROACH_SPEED = 1.0      # m/s of the pulled path
-
-
-def blend_future(st: State, scene: Scene) -> State:
-    """Pull the predicted future keys towards the path the capture takes near the chair (NSM-style
-    trajectory blending): walking, a straight line to the pre-sit point in front of the seat,
-    facing the walk direction and then the chair's facing; sitting, back onto the seat goal, facing
-    the chair's facing. Positions and directions are in the root frame, like the keys."""
-    if st.future is None or TRAJECTORY_BLEND <= 0:
-        return st
-    inv = rot_z(st.yaw).T[:2, :2]
-    face = facing_direction(scene.goal_yaw)[:2]
-    target = scene.goal_pos[:2] if st.sitting else scene.goal_pos[:2] + PRE_SIT_DISTANCE * face
-    rel = target - st.root[:2]
-    dist = float(np.linalg.norm(rel))
-    if not st.sitting and (not BLEND_APPROACH or dist > BLEND_RADIUS):
-        return st
-    fut = st.future.copy()
-    for k, off in enumerate(F.FUTURE_OFFSETS):
-        t = off / F.FPS
-        u = 1.0 if dist < 1e-6 else min(1.0, t * APPROACH_SPEED / dist)
-        pos = inv @ (rel * u)
-        d_world = face if (st.sitting or dist < 0.3) else rel / max(dist, 1e-6)
-        w = TRAJECTORY_BLEND * (k + 1) / len(F.FUTURE_OFFSETS)
-        fut[k, :2] = (1 - w) * fut[k, :2] + w * pos
-        d = (1 - w) * fut[k, 2:4] + w * (inv @ d_world)
-        fut[k, 2:4] = d / max(float(np.linalg.norm(d)), 1e-6)
-    st.future = fut
-    return st
 
 
 def _walk_phase(phi: np.ndarray) -> float:
@@ -303,7 +261,7 @@ def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_y
         else:
             st.history_hand_phase = st.history_hand_phase[-PIVOT_FRAME:] + [np.zeros(2)]
         y = models.posenet(clip_to_data(models, posenet_input(st, scene)))
-        st = blend_future(apply_output(st, y, body), scene)
+        st = apply_output(st, y, body)
         for k, v in (("joints", st.joints), ("glob_rot", st.glob_rot), ("root", st.root), ("yaw", st.yaw),
                      ("phase", st.phase), ("hand_phase", st.history_hand_phase[-1])):
             out[k].append(v)
