@@ -2,9 +2,10 @@
 
     python -m model_export.check_contactnet [--model couch_addon/weights/couch_models.npz] [--samples 10]
 
-For each held-out catalogue chair, draws samples with the numpy runtime (the same code the add-on
-runs) and measures each sampled palm position's distance to the chair surface and the part it lands
-on (nearest box). Prints the figures, writes them as JSON with --json, and exits 1 when the median
+For each seat of each held-out catalogue chair, draws samples with the numpy runtime (the same code
+the add-on runs) and measures each sampled palm position's distance to the chair surface, the part
+it lands on (nearest box), whether each hand lands on its own side of the sitter and how often a
+sample lies more than 1 cm inside the chair. Prints the figures, writes them as JSON with --json, and exits 1 when the median
 distance is 2 cm or more or fewer than 90 % of the samples land on a seat or an armrest.
 """
 
@@ -18,20 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from couch_addon.core import metrics
-from couch_addon.core.features import contactnet_condition, unit_to_contacts
 from couch_addon.core.nets import load_models
 from couch_addon.core.procedural_chairs import PART_LABELS, Chair, catalogue
-from couch_addon.core.sensors import MeshField, chair_occupancy
+from couch_addon.core.rollout import sample_contacts
+from couch_addon.core.sensors import MeshField
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "couch_addon" / "weights" / "couch_models.npz"
 TOUCHED_PARTS = ("seat", "armrest_left", "armrest_right")
-
-
-def condition_of(chair: Chair) -> tuple[np.ndarray, MeshField]:
-    v, f, _ = chair.mesh()
-    field = MeshField(v, f)
-    b = chair.bounds()
-    return contactnet_condition(chair_occupancy(field, b), b), field
 
 
 def nearest_part(chair: Chair, points: np.ndarray) -> list[str]:
@@ -44,26 +38,34 @@ def check(model_path: str | Path, samples: int = 10, seed: int = 0) -> dict[str,
     models = load_models(model_path)
     if models.contactnet is None:
         raise SystemExit(f"{model_path} holds no ContactNet")
-    rng = np.random.default_rng(seed)
-    dists, parts, spreads = [], [], []
-    for chair in catalogue("heldout"):
-        cond, field = condition_of(chair)
-        contacts, present = models.contactnet.sample(cond, samples, rng)
-        pts = unit_to_contacts(contacts.reshape(-1, 2, 3), chair.bounds())
-        use = present > 0.5
-        p = pts[use]
-        if len(p):
-            dists.append(np.abs(field.signed_distance(p)))
-            parts += nearest_part(chair, p)
-        both = pts[use.all(1)]
-        if len(both) > 1:  # APD of the samples (cm), as in the paper's diversity figure
-            spreads.append(metrics.mean_pairwise_distance(both) * 100)
+    dists, parts, spreads, own_side, inside = [], [], [], [], []
+    for c, chair in enumerate(catalogue("heldout")):
+        v, f, _ = chair.mesh()
+        field = MeshField(v, f)
+        seat_y = float(chair.seat_extent()[:, 1].mean())
+        for k, spot_x in enumerate(chair.sit_spots_x()):
+            pts = sample_contacts(models, field, np.zeros(4), samples, seed=seed + 100 * c + k,
+                                  seat=np.array([spot_x, seat_y, chair.seat_top]))
+            use = ~np.isnan(pts[..., 0])
+            p = pts[use]
+            if len(p):
+                sd = field.signed_distance(p)
+                dists.append(np.abs(sd))
+                inside.append(sd < -0.01)
+                parts += nearest_part(chair, p)
+            for hand, sign in ((0, 1.0), (1, -1.0)):   # the sitter's left is +x in the chair frame
+                own_side += list(sign * (pts[use[:, hand], hand, 0] - spot_x) > 0)
+            both = pts[use.all(1)]
+            if len(both) > 1:  # APD of the samples (cm), as in the paper's diversity figure
+                spreads.append(metrics.mean_pairwise_distance(both.reshape(len(both), -1)) * 100)
     dist = np.concatenate(dists) * 100 if dists else np.array([np.nan])
     return {
         "chairs": len(catalogue("heldout")), "samples_per_chair": samples, "hands_sampled": int(len(dist)),
         "median_surface_distance_cm": float(np.median(dist)), "p90_surface_distance_cm": float(np.percentile(dist, 90)),
         "on_touched_parts_percent": 100.0 * float(np.mean([p in TOUCHED_PARTS for p in parts])) if parts else 0.0,
         "sample_apd_cm": float(np.mean(spreads)) if spreads else float("nan"),
+        "own_side_percent": 100.0 * float(np.mean(own_side)) if own_side else float("nan"),
+        "inside_chair_percent": 100.0 * float(np.mean(np.concatenate(inside))) if inside else float("nan"),
         "parts": {k: parts.count(k) for k in PART_LABELS},
     }
 

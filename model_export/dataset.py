@@ -2,7 +2,8 @@
 
     python -m model_export.dataset CAPTURE_DIR --out data/features.npz [--stride 3]
 
-- PoseNet: frame pairs (i -> i+1): X_i (the PoseNet input layout) and Y_{i+1} (its output layout).
+- PoseNet: frame pairs (i -> i+1): X_i (the PoseNet input layout) and Y_{i+1} (its output layout),
+  plus `posenet_aux` (palm offsets, contacts in the root frame, active hands) for rollout training.
 - ControlNet: windows of consecutive frames where the control is active (a hand with a contact,
   the root within CONTROL_RADIUS of the seat goal): inputs (h~_i, phi_i), targets C+_{i+1}.
 - ContactNet (`contactnet_samples`): one sample per sequence with a contact: the chair-centric
@@ -112,7 +113,15 @@ def sequence_features(seq: dict[str, Any], stride: int = 1, folder: str | None =
     ], -1)
     assert x.shape[1] == F.POSENET_INPUT.size and y.shape[1] == F.POSENET_OUTPUT.size
 
-    out: dict[str, np.ndarray] = {"posenet_x": x.astype(np.float32), "posenet_y": y.astype(np.float32)}
+    # What training over rollouts needs to rebuild C from the network's own palms (`scheduled.py`):
+    # the palm offsets from the wrists, each contact in the root frame of frame i, which hands are on.
+    offsets = seq["rest_offsets"].astype(np.float64)[list(HANDS)].reshape(-1)
+    contact_root = F.to_root(np.repeat(contacts[None], n, 0)[frames], root[frames], yaw[frames])
+    on = active[frames]
+    aux = np.concatenate([np.repeat(offsets[None], len(frames), 0),
+                          (contact_root * on[..., None]).reshape(len(frames), -1), on], -1)
+    out: dict[str, np.ndarray] = {"posenet_x": x.astype(np.float32), "posenet_y": y.astype(np.float32),
+                                  "posenet_aux": aux.astype(np.float32)}
     # ControlNet windows over the active span (every frame: the LSTM needs consecutive frames).
     act_frames = np.flatnonzero(active.any(1)[1:-1]) + 1
     cx, cy, cm = [], [], []
@@ -145,16 +154,20 @@ def contactnet_samples(folder: str | Path, mirror: bool = True) -> dict[str, np.
         seq = load_sequence(Path(folder) / entry["file"])
         mask = seq["contact_mask"].astype(bool)
         bounds, field = chair_field(str(seq["chair_id"]), str(folder))
-        occ = sensors.chair_occupancy(field, bounds)
+        seat = world_to_chair(seq["sit_target"].astype(np.float64)[None], seq["chair_pose"])[0]
+        box = F.contactnet_box(seat[:2])
+        occ = sensors.chair_occupancy(field, box)
         c = world_to_chair(np.nan_to_num(seq["contact_points"].astype(np.float64)), seq["chair_pose"])
         split = split_of(entry)
-        versions = [(occ, c, mask)]
-        if mirror and split == "train":
-            flipped = c[::-1] * np.array([-1.0, 1.0, 1.0])
-            versions.append((occ.reshape(8, 8, 8)[::-1].ravel(), flipped, mask[::-1]))
-        for o, cc, m in versions:
-            unit = F.contacts_to_unit(cc, bounds) * m[:, None]
-            out.setdefault(f"{split}_contactnet_condition", []).append(F.contactnet_condition(o, bounds))
+        versions = [(occ, c, mask, bounds)]
+        if mirror and split == "train":   # the chair mirrored about the seat's centre line
+            flip = np.array([-1.0, 1.0, 1.0])
+            flipped = (c[::-1] - [seat[0], 0, 0]) * flip + [seat[0], 0, 0]
+            fb = np.sort((bounds - [seat[0], 0, 0]) * flip + [seat[0], 0, 0], axis=0)
+            versions.append((occ.reshape(8, 8, 8)[::-1].ravel(), flipped, mask[::-1], fb))
+        for o, cc, m, bb in versions:
+            unit = F.contacts_to_unit(cc, box) * m[:, None]
+            out.setdefault(f"{split}_contactnet_condition", []).append(F.contactnet_condition(o, bb, box))
             out.setdefault(f"{split}_contactnet_contacts", []).append(np.concatenate([unit.ravel(), m]))
     return {k: np.stack(v).astype(np.float32) for k, v in out.items()}
 

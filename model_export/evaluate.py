@@ -14,8 +14,13 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
 - penetration: per-frame deepest capsule penetration into the chair (seat ignored under pelvis and
   thighs, hands ignored at their contacts), mean cm; foot skating: ground speed of a foot while it is
   on the floor by height (within 2.5 cm of its standing height), mean cm/s;
+- control response: does the raw palm follow its contact? For test scenes with contacts, the
+  contacts are shifted by 10 cm along +-x, +-y, +-z (chair frame) and the scene rolled out again;
+  per hand, the palm at its closest approach to the shifted contact, minus the unshifted run's palm
+  chosen the same way (closest to the shifted contact), projected on the shift, over the shift's
+  length. A hand that ignores its contact scores 0, one that follows it 1;
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
-  distance from each sample to the closest ground-truth contact pair on the held-out chairs.
+  distance from each sample to the closest ground-truth contact pair of that seat.
 Writes report.md, metrics.json, ap_curve.png into --out.
 """
 
@@ -140,6 +145,46 @@ def run_model(models: Models, test: list[dict[str, Any]], fields: dict[str, Mesh
     return {"rows": rows, "locked": np.array(locked), "jv": jv}
 
 
+CONTROL_SHIFT = 0.10  # m
+
+
+def palm_track(models: Models, sc: dict[str, Any], field: MeshField, contacts: np.ndarray) -> np.ndarray:
+    """(T, 2, 3) raw palms of one test scene rolled out with the given contacts (chair frame)."""
+    scene = make_scene(field, np.zeros(4), sc["goal"], contacts, sc["chair"].bounds())
+    out = rollout(models, sc["body"], scene, sc["start"], sc["yaw"], int(SECONDS * F.FPS))
+    return out["joints"][:, [22, 23]]
+
+
+def closest_approach(palms: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The palm (3,) at the frame where it is closest to `target` (3,)."""
+    return palms[np.argmin(np.linalg.norm(palms - target, axis=-1))]
+
+
+def control_response(models: Models, test: list[dict[str, Any]], fields: dict[str, MeshField],
+                     scenes_used: int = 12, shift: float = CONTROL_SHIFT) -> dict[str, Any]:
+    """The palm's response to a shift of its contact (see the module docstring): mean, per axis."""
+    per_axis: dict[str, list[float]] = {"x": [], "y": [], "z": []}
+    with_contacts = [sc for sc in test if not np.isnan(sc["contacts"][:, 0]).all()][:scenes_used]
+    for sc in with_contacts:
+        field = fields[sc["chair"].chair_id]
+        hands = np.flatnonzero(~np.isnan(sc["contacts"][:, 0]))
+        base = palm_track(models, sc, field, sc["contacts"])
+        for axis, name in enumerate("xyz"):
+            for sign in (1.0, -1.0):
+                delta = np.zeros(3)
+                delta[axis] = sign * shift
+                moved = sc["contacts"].copy()
+                moved[hands] += delta
+                shifted = palm_track(models, sc, field, moved)
+                for h in hands:
+                    gain = closest_approach(shifted[:, h], moved[h]) - closest_approach(base[:, h], moved[h])
+                    per_axis[name].append(float(gain @ delta / shift ** 2))
+    allv = [v for vs in per_axis.values() for v in vs]
+    return {"control_response": float(np.mean(allv)) if allv else float("nan"),
+            **{f"control_response_{k}": float(np.mean(v)) if v else float("nan") for k, v in per_axis.items()},
+            "control_response_hands": len(allv) // 6}
+
+
 def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, seed: int) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     spreads = []
@@ -147,24 +192,30 @@ def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, 
     for k in range(chairs):
         chair = build_chair(f"unseen_{k:03d}", _finish(sample_spec(families[k % 4], rng, heldout=True)))
         v, f, _ = chair.mesh()
-        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed + k)
+        seat = np.array([0.0, float(chair.seat_extent()[:, 1].mean()), chair.seat_top])
+        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed + k, seat=seat)
         both = s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6)
         if len(both) > 1:
             spreads.append(metrics.mean_pairwise_distance(both) * 100)
-    # Ground truth: the capture's contact pairs per held-out chair (chair frame).
-    gt: dict[str, list[np.ndarray]] = {}
+    # Ground truth: the capture's contact pairs per held-out chair and seat (chair frame).
+    gt: dict[tuple[str, float], list[np.ndarray]] = {}
+    seats: dict[tuple[str, float], np.ndarray] = {}
     for seq in seqs:
         if seq["contact_mask"].all():
-            pts = world_to_chair(seq["contact_points"].astype(np.float64), seq["chair_pose"].astype(np.float64))
-            gt.setdefault(str(seq["chair_id"]), []).append(pts.reshape(-1))
+            pose = seq["chair_pose"].astype(np.float64)
+            pts = world_to_chair(seq["contact_points"].astype(np.float64), pose)
+            seat = world_to_chair(seq["sit_target"].astype(np.float64)[None], pose)[0]
+            key = (str(seq["chair_id"]), round(float(seat[0]), 1))
+            gt.setdefault(key, []).append(pts.reshape(-1))
+            seats.setdefault(key, seat)
     gt_spreads, mins = [], []
-    for cid, pairs in gt.items():
+    for (cid, _), pairs in gt.items():
         p = np.array(pairs)
         if len(p) > 1:
             gt_spreads.append(metrics.mean_pairwise_distance(p) * 100)
         chair = chair_by_id(cid)
         v, f, _ = chair.mesh()
-        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed)
+        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed, seat=seats[(cid, _)])
         for sample in s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6):
             mins.append(np.linalg.norm(p - sample, axis=-1).min() / np.sqrt(2) * 100)  # per-hand RMS
     return {"contactnet_apd_cm": float(np.mean(spreads)), "gt_contact_apd_cm": float(np.mean(gt_spreads)),
@@ -221,7 +272,7 @@ def ap_curve_png(curves: dict[str, np.ndarray], out_png: Path) -> None:
 
 
 def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: Path | None, seed: int = 0,
-             contactnet_chairs: int = 200) -> dict[str, Any]:
+             contactnet_chairs: int = 200, response_scenes: int = 12) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     seqs = heldout_sequences(capture)
@@ -265,6 +316,10 @@ def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: 
                   "baseline_penetration_cm": _mean(base["rows"], "penetration"),
                   "baseline_foot_skate_cms": _mean(base["rows"], "skate")})
         curves["baseline (NSM+Control)"] = np.concatenate([r["contact"] for r in base["rows"]])
+    m.update(control_response(load_models(model_path), test, fields, response_scenes))
+    if base is not None:
+        m.update({f"baseline_{k}": v for k, v in
+                  control_response(load_models(baseline_path), test, fields, response_scenes).items()})
     m.update(contactnet_figures(load_models(model_path), seqs, contactnet_chairs, seed))
     m["seconds"] = round(time.time() - t0, 1)
     (out / "metrics.json").write_text(json.dumps(m, indent=1))
@@ -300,6 +355,13 @@ def report_md(m: dict[str, Any]) -> str:
                   "`python -m model_export.train posenet --control baseline`."]
     lines += [
         "", "![AP against the threshold](ap_curve.png)", "",
+        "## Control response", "",
+        f"Shifting the given contacts by {100 * CONTROL_SHIFT:.0f} cm (x, y, z, both signs; "
+        f"{m['control_response_hands']} hands) moves the raw palm's closest approach by "
+        f"{m['control_response']:.2f} of the shift (x {m['control_response_x']:.2f}, y {m['control_response_y']:.2f}, "
+        f"z {m['control_response_z']:.2f}; 0 = ignores the contact, 1 = follows it)"
+        + (f"; baseline {m['baseline_control_response']:.2f}." if m.get("baseline_control_response") is not None
+           else "."), "",
         "## Diversity (Table 3) and quality", "",
         "| | ours | ground truth | ratio |", "|---|---|---|---|",
         f"| APD approach | {m['apd_approach']:.3f} | {m['gt_apd_approach']:.3f} | "
@@ -325,10 +387,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default=str(SHIPPED))
     ap.add_argument("--baseline", default=str(BASELINE), help="the baseline's model file ('' for none)")
     ap.add_argument("--contactnet-chairs", type=int, default=200)
+    ap.add_argument("--response-scenes", type=int, default=12, help="scenes for the control response (7 runs each)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     m = evaluate(Path(args.capture), Path(args.out), args.sequences, Path(args.model),
-                 Path(args.baseline) if args.baseline else None, args.seed, args.contactnet_chairs)
+                 Path(args.baseline) if args.baseline else None, args.seed, args.contactnet_chairs,
+                 args.response_scenes)
     for k, v in m.items():
         print(f"{k}: {v}")
     return 0

@@ -1,15 +1,21 @@
-"""Fine-tune PoseNet on its own rollouts (scheduled sampling, as SAMP trains over rollouts).
+"""Train PoseNet over its own rollouts, so that following the control signal C is the lowest loss.
 
-    python -m model_export.scheduled --capture data/capture --base runs/main --out runs/scheduled \\
-        [--steps 12] [--epochs 3] [--sequences 200]
+    python -m model_export.scheduled --capture data/capture --base couch_addon/weights/couch_models.npz \\
+        --out runs/rollout [--steps 45] [--windows 6000] [--sequences 450]
 
-The rollout feeds PoseNet its own J back every frame (`core/rollout.py`) while the root, the goal,
-the sensors and the control come from the track; teacher-forced training never showed the network
-its own drift. Here each sample is a run of `--steps` consecutive frames (stride-1 features of the
-first `--sequences` sequences): the first frame's input is the data's, every later frame's J is the
-network's previous output (gradients flow through it), everything else the data's. Starts from
-BASE/posenet.final.pt with BASE's normalisation, and exports OUT/couch_models.npz with BASE's
-ControlNet and ContactNet, so it is a drop-in model file.
+Teacher-forced, one frame ahead, C adds almost nothing (the pose's own velocity predicts the next
+palm to 0.35 cm), so PoseNet learned to ignore it. Here each sample is a run of `--steps`
+consecutive frames (1.5 s by default, as long as a reach) where every frame after the first is fed
+the network's own J, and C is rebuilt the way the rollout builds it: key 0 is the network's own
+palm relative to the contact (its drift included), the later keys the recorded plan with that drift
+fading out over the second. A palm term on the frames that reach for or hold a contact, windows
+with contacts drawn more often, C kept out of input dropout and a teacher-forced batch in every
+step (to keep the motion's diversity) make the rest. Grounding as the rollout does it: while the
+recorded feet are on the floor, the network's lower foot is put on it.
+
+`--base` is a run folder (``posenet.final.pt`` + ``*.norm.npz``) or an exported model file; the
+export in OUT/couch_models.npz takes ControlNet and ContactNet from `--others` (a run folder or a
+model file, default: the base).
 """
 
 from __future__ import annotations
@@ -24,11 +30,46 @@ import numpy as np
 import torch
 
 from couch_addon.core import features as F
+from couch_addon.core.skeleton import JOINT_INDEX
 from model_export.dataset import build
 from model_export.export import export_models
 from model_export.train import NETWORKS, make_model
 
 J_IN, J_OUT = F.POSENET_INPUT.slice("J"), F.POSENET_OUTPUT.slice("J")
+C_IN = F.POSENET_INPUT.slice("C")
+WRISTS = (JOINT_INDEX["L_Wrist"], JOINT_INDEX["R_Wrist"])
+FEET = (JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"])
+KEYS = len(F.CONTROL_OFFSETS)
+PALM_SCALE = 0.05          # m: a palm error of 5 cm costs as much as one unit of normalised MSE
+FLOOR_FEET = 0.10          # m: recorded lower foot below this = standing or walking (grounded)
+
+
+def load_run(source: Path, tiny: bool = False) -> tuple[dict[str, torch.nn.Module], dict[str, np.ndarray]]:
+    """The networks and normalisation stats of a run folder or of an exported model file."""
+    models: dict[str, torch.nn.Module] = {}
+    norm: dict[str, np.ndarray] = {}
+    if source.is_dir():
+        for net in NETWORKS:
+            if not (source / f"{net}.final.pt").exists():
+                continue
+            m = make_model(net, tiny)
+            m.load_state_dict(torch.load(source / f"{net}.final.pt", map_location="cpu", weights_only=False)["model"])
+            models[net] = m.eval()
+            with np.load(source / f"{net}.norm.npz") as st:
+                norm.update({f"{net}/{k}": st[k] for k in st.files})
+        return models, norm
+    with np.load(source) as f:
+        arrays = {k: f[k] for k in f.files}
+    for net in (str(n) for n in arrays["networks"]):
+        config = json.loads(str(arrays[f"config/{net}"]))
+        m = make_model(net, tiny)
+        m = type(m)(type(m.config)(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}))
+        prefix = f"weights/{net}/"
+        m.load_state_dict({k[len(prefix):]: torch.from_numpy(v.astype(np.float32))
+                           for k, v in arrays.items() if k.startswith(prefix)})
+        models[net] = m.eval()
+        norm.update({k[len("norm/"):]: v for k, v in arrays.items() if k.startswith(f"norm/{net}/")})
+    return models, norm
 
 
 def window_starts(x: np.ndarray, y: np.ndarray, steps: int) -> np.ndarray:
@@ -41,81 +82,269 @@ def window_starts(x: np.ndarray, y: np.ndarray, steps: int) -> np.ndarray:
     return np.flatnonzero(run >= steps - 1)
 
 
-def rollout_loss(model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, starts: torch.Tensor, steps: int,
-                 stats: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Mean MSE over `steps` frames with PoseNet's own J fed back (normalised units)."""
-    x = xn[starts].clone()
-    loss = torch.zeros(())
-    for k in range(steps):
-        pred = model(x)
-        loss = loss + torch.nn.functional.mse_loss(pred, yn[starts + k])
-        if k + 1 < steps:
-            j = pred[:, J_OUT] * stats["y_std"][J_OUT] + stats["y_mean"][J_OUT]
-            x = xn[starts + k + 1].clone()
-            x[:, J_IN] = (j - stats["x_mean"][J_IN]) / stats["x_std"][J_IN]
-    return loss / steps
+def sixd_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3), the same Gram-Schmidt as `core.skeleton.sixd_to_matrix` (columns)."""
+    a = torch.nn.functional.normalize(d6[..., 0:3], dim=-1)
+    b = d6[..., 3:6] - (a * d6[..., 3:6]).sum(-1, keepdim=True) * a
+    b = torch.nn.functional.normalize(b, dim=-1)
+    return torch.stack([a, b, torch.cross(a, b, dim=-1)], -1)
 
 
-def fine_tune(capture: Path, base: Path, out: Path, steps: int = 12, epochs: int = 3, sequences: int = 200,
-              lr: float = 2e-4, batch: int = 128, seed: int = 0, tiny: bool = False, log=print) -> Path:
+def palms(j: torch.Tensor, hand_offsets: torch.Tensor) -> torch.Tensor:
+    """(B, 2, 3) palms in the root frame from a J block (B, 264) and the palm offsets (B, 6): the
+    wrist's position plus its global rotation applied to the palm's rest offset (the FK step)."""
+    jj = j.reshape(len(j), F.NUM_JOINTS, 12)[:, list(WRISTS)]
+    rot = sixd_to_matrix(jj[..., 3:9])
+    return jj[..., :3] + (rot @ hand_offsets.reshape(-1, 2, 3, 1))[..., 0]
+
+
+def rebuilt_control(c_rec: torch.Tensor, palm_own: torch.Tensor, palm_rec: torch.Tensor,
+                    active: torch.Tensor) -> torch.Tensor:
+    """C with key 0 from the network's own palm and the plan's later keys shifted by its drift,
+    fading to the recorded plan at 1 s (as ControlNet replans from wherever the palm is)."""
+    fade = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
+    drift = ((palm_own - palm_rec) * active[..., None])[:, :, None, :] * fade       # (B, 2, 7, 3)
+    c = c_rec.clone()
+    c[:, :42] = c_rec[:, :42] + drift.reshape(len(c), 42)
+    return c
+
+
+class RolloutLoss:
+    """Normalised MSE over a rollout of `steps` frames with the network's own J and C fed back,
+    plus the palm term on contact frames."""
+
+    def __init__(self, norm: dict[str, np.ndarray], steps: int, palm_weight: float) -> None:
+        t = {k: torch.from_numpy(norm[f"posenet/{k}"]) for k in ("x_mean", "x_std", "y_mean", "y_std")}
+        self.xm, self.xs, self.ym, self.ys = t["x_mean"], t["x_std"], t["y_mean"], t["y_std"]
+        self.steps, self.palm_weight = steps, palm_weight
+
+    def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
+                 starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        b = len(starts)
+        gain = 0.75 + 0.3 * torch.rand(b, 2, 1, generator=gen)     # ControlNet's phases run lower than the data's
+        x = xn[starts].clone()
+        mse_sum = palm_sum = torch.zeros(())
+        palm_err = []
+        for k in range(self.steps):
+            idx = starts + k
+            pred = model(x)
+            mse_sum = mse_sum + torch.nn.functional.mse_loss(pred, yn[idx])
+            j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            a = aux[idx + 1]
+            c_next = xn[idx + 1, C_IN] * self.xs[C_IN] + self.xm[C_IN]
+            on = a[:, 14:16]                                                 # reaching for or holding
+            j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            d = (palms(j_pred, a[:, :6]) - palms(j_rec, a[:, :6])).norm(dim=-1)       # (B, 2)
+            palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * on).sum() / on.sum().clamp(min=1.0)
+            palm_err.append((d * on).sum().item() / max(on.sum().item(), 1.0))
+            if k + 1 == self.steps:
+                break
+            # Grounding (rollout.apply_output): while standing, the lower foot on the floor.
+            jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
+            rec = j_rec.reshape(b, F.NUM_JOINTS, 12)
+            low_rec = rec[:, list(FEET), 2].min(1).values
+            shift = torch.where(low_rec < FLOOR_FEET, low_rec - jj[:, list(FEET), 2].min(1).values.detach(), 0.0)
+            jj = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1)
+            j_fed = jj.reshape(b, -1)
+            x = xn[idx + 1].clone()
+            x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
+            c = rebuilt_control(c_next, palms(j_fed, a[:, :6]), palms(j_rec, a[:, :6]), a[:, 12:14])
+            c[:, 42:] = (c[:, 42:].reshape(b, 2, KEYS) * gain).reshape(b, 14)
+            x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
+        loss = (mse_sum + self.palm_weight * palm_sum) / self.steps
+        return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err))}
+
+
+def keep_control_out_of_dropout(model: torch.nn.Module) -> None:
+    """The experts' input dropout never drops C: the control must always be there to be followed."""
+    rest = list(model.config.rest_indices)
+    c_pos = torch.tensor([rest.index(i) for i in range(C_IN.start, C_IN.stop)])
+    drop = model.dropout
+
+    class KeepControl(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.first = True
+
+        def forward(self, h: torch.Tensor) -> torch.Tensor:
+            out = drop(h)
+            if self.training and h.shape[1] == model.config.expert_input_size:
+                out = out.clone()
+                out[:, c_pos] = h[:, c_pos]
+            return out
+
+    model.dropout = KeepControl()
+
+
+def contact_windows(aux: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarray:
+    """Which windows contain a frame where a hand is on (reaching, holding, releasing)."""
+    on = aux[:, 14:16].any(1).astype(np.int64)
+    csum = np.concatenate([[0], np.cumsum(on)])
+    return (csum[starts + steps] - csum[starts]) > 0
+
+
+def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = None, steps: int = 45,
+              windows: int = 6000, sequences: int = 450, lr: float = 2e-4, batch: int = 32,
+              palm_weight: float = 0.5, contact_oversample: float = 3.0, teacher_weight: float = 0.5,
+              seed: int = 0, tiny: bool = False, control: str = "couch", features: Path | None = None,
+              log=print) -> Path:
+    """Fine-tune BASE's PoseNet on `windows` rollout windows; export OUT/couch_models.npz."""
     torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
-    norm: dict[str, np.ndarray] = {}
-    for net in NETWORKS:
-        with np.load(base / f"{net}.norm.npz") as st:
-            norm.update({f"{net}/{k}": st[k] for k in st.files})
-    data = build(capture, stride=1, limit=sequences, progress=False)
-    x, y = data["train_posenet_x"], data["train_posenet_y"]
-    starts = window_starts(x, y, steps)
+    base_models, norm = load_run(base, tiny)
+    if features is not None:
+        with np.load(features) as f:
+            data = {k: f[k] for k in ("train_posenet_x", "train_posenet_y", "train_posenet_aux")}
+    else:
+        data = build(capture, stride=1, limit=sequences, progress=False)
+    x, y, aux = data["train_posenet_x"], data["train_posenet_y"], data["train_posenet_aux"]
+    del data
+    # Frames where a hand reaches for, holds or lets go of its contact (its phase in C is on).
+    reach = x[:, C_IN][:, 42:].reshape(len(x), 2, KEYS)[:, :, 0] > 0.02
+    aux = np.concatenate([aux, reach.astype(np.float32)], 1)
+    if control == "baseline":
+        x[:, C_IN] = F.baseline_control_from_control(x[:, C_IN]).astype(x.dtype)
+    starts = window_starts(x, y, steps + 1)
     if not len(starts):
-        raise SystemExit(f"no runs of {steps} consecutive frames in {capture}")
-    stats = {k: torch.from_numpy(norm[f"posenet/{k}"]) for k in ("x_mean", "x_std", "y_mean", "y_std")}
-    xn = torch.from_numpy((x - norm["posenet/x_mean"]) / norm["posenet/x_std"])
+        raise SystemExit(f"no runs of {steps + 1} consecutive frames in {capture}")
+    has_contact = contact_windows(aux, starts, steps)
+    weights = np.where(has_contact, contact_oversample, 1.0)
+    weights /= weights.sum()
+    x -= norm["posenet/x_mean"]
+    x /= norm["posenet/x_std"]
+    xn = torch.from_numpy(x)
     yn = torch.from_numpy((y - norm["posenet/y_mean"]) / norm["posenet/y_std"])
-    del data, x, y
-    model = make_model("posenet", tiny)
-    model.load_state_dict(torch.load(base / "posenet.final.pt", map_location="cpu", weights_only=False)["model"])
+    auxt = torch.from_numpy(aux)
+    model = base_models["posenet"]
+    keep_control_out_of_dropout(model)
+    if control == "baseline":
+        loss_fn = BaselineRolloutLoss(norm, steps, palm_weight)
+    else:
+        loss_fn = RolloutLoss(norm, steps, palm_weight)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    history = []
-    for epoch in range(epochs):
-        t0, total, n = time.time(), 0.0, 0
-        model.train()
-        order = torch.from_numpy(np.random.default_rng([seed, epoch]).permutation(starts))
-        for b in range(0, len(order), batch):
-            loss = rollout_loss(model, xn, yn, order[b:b + batch], steps, stats)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total, n = total + float(loss.detach()), n + 1
-        history.append(total / n)
-        log(f"epoch {epoch}: rollout loss {total / n:.4f} over {len(starts)} windows of {steps} "
-            f"({time.time() - t0:.0f} s)")
+    rng = np.random.default_rng(seed)
+    n_batches = max(1, windows // batch)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, n_batches)
+    log(f"{len(starts)} windows of {steps} frames ({has_contact.mean():.0%} with a contact), "
+        f"{n_batches} batches of {batch}")
+    history: dict[str, list[float]] = {"loss": [], "mse": [], "palm_cm": [], "teacher": []}
+    first = 0
+    checkpoint = out / "posenet.rollout.pt"
+    if checkpoint.exists():                      # resume where a stopped run left off
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        model.load_state_dict(saved["model"])
+        opt.load_state_dict(saved["optimizer"])
+        sched.load_state_dict(saved["scheduler"])
+        first, history = saved["step"], saved["history"]
+        rng = np.random.default_rng([seed, first])
+        log(f"resumed at batch {first}")
+    t0 = time.time()
+    model.train()
+    for step in range(first, n_batches):
+        chosen = torch.from_numpy(rng.choice(starts, size=batch, p=weights))
+        loss, parts = loss_fn(model, xn, yn, auxt, chosen, gen)
+        tf_idx = torch.from_numpy(rng.integers(0, len(xn), size=4 * batch))
+        teacher = torch.nn.functional.mse_loss(model(xn[tf_idx]), yn[tf_idx])
+        total = loss + teacher_weight * teacher
+        opt.zero_grad()
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        for k, v in (("loss", float(loss.detach())), ("mse", parts["mse"]), ("palm_cm", parts["palm_cm"]),
+                     ("teacher", float(teacher.detach()))):
+            history[k].append(v)
+        if (step + 1) % 25 == 0 or step + 1 == n_batches:
+            recent = {k: float(np.mean(v[-25:])) for k, v in history.items()}
+            log(f"batch {step + 1}/{n_batches}: rollout {recent['loss']:.4f} (mse {recent['mse']:.4f}, palm "
+                f"{recent['palm_cm']:.2f} cm on contact frames), teacher {recent['teacher']:.4f}, "
+                f"{time.time() - t0:.0f} s")
+            tmp = checkpoint.with_suffix(".tmp")
+            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                        "step": step + 1, "history": history}, tmp)
+            tmp.replace(checkpoint)
     model.eval()
     torch.save({"model": model.state_dict(), "config": model.config}, out / "posenet.final.pt")
-    others = {}
-    for net in ("controlnet", "contactnet"):
-        m = make_model(net, tiny)
-        m.load_state_dict(torch.load(base / f"{net}.final.pt", map_location="cpu", weights_only=False)["model"])
-        others[net] = m.eval()
-    summary = {"base": str(base), "steps": steps, "epochs": epochs, "sequences": sequences, "rollout_loss": history}
+    np.savez(out / "posenet.norm.npz", **{k.split("/")[1]: v for k, v in norm.items() if k.startswith("posenet/")})
+    other_models, other_norm = load_run(others, tiny) if others is not None else (base_models, norm)
+    norm_all = {**{k: v for k, v in other_norm.items() if not k.startswith("posenet/")},
+                **{k: v for k, v in norm.items() if k.startswith("posenet/")}}
+    summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
+               "sequences": sequences, "palm_weight": palm_weight, "teacher_weight": teacher_weight,
+               "seconds": round(time.time() - t0, 1), "control": control,
+               "last_rollout_loss": float(np.mean(history["loss"][-25:])),
+               "last_palm_cm": float(np.mean(history["palm_cm"][-25:]))}
     (out / "scheduled.summary.json").write_text(json.dumps(summary, indent=1))
-    return export_models(out / "couch_models.npz", model, others["controlnet"], others["contactnet"], norm,
-                         {"trained_on": str(capture), "fine_tuned": summary, "tiny": tiny})
+    nets = {"controlnet": None, "contactnet": None} if control == "baseline" else \
+        {n: other_models.get(n) for n in ("controlnet", "contactnet")}
+    norm_all = {k: v for k, v in norm_all.items() if k.split("/")[0] == "posenet" or nets.get(k.split("/")[0])}
+    return export_models(out / "couch_models.npz", model, nets["controlnet"], nets["contactnet"], norm_all,
+                         {"trained_on": str(capture), "fine_tuned": summary, "tiny": tiny, "control": control})
+
+
+class BaselineRolloutLoss(RolloutLoss):
+    """The NSM+Control baseline trained the same way: its C (the straight line palm -> contact and
+    on/off flags) is rebuilt from its own palm every frame, as the rollout builds it."""
+
+    def __call__(self, model, xn, yn, aux, starts, gen):  # type: ignore[override]
+        b = len(starts)
+        x = xn[starts].clone()
+        mse_sum = palm_sum = torch.zeros(())
+        palm_err = []
+        for k in range(self.steps):
+            idx = starts + k
+            pred = model(x)
+            mse_sum = mse_sum + torch.nn.functional.mse_loss(pred, yn[idx])
+            j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            a = aux[idx + 1]
+            on = a[:, 12:14]
+            reach = a[:, 14:16]
+            d = (palms(j_pred, a[:, :6]) - palms(j_rec, a[:, :6])).norm(dim=-1)
+            palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * reach).sum() / reach.sum().clamp(min=1.0)
+            palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
+            if k + 1 == self.steps:
+                break
+            jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
+            low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
+            shift = torch.where(low_rec < FLOOR_FEET, low_rec - jj[:, list(FEET), 2].min(1).values.detach(), 0.0)
+            j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
+            x = xn[idx + 1].clone()
+            x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
+            rel = (palms(j_fed, a[:, :6]) - a[:, 6:12].reshape(b, 2, 3)) * on[..., None]
+            u = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
+            line = (rel[:, :, None, :] * u).reshape(b, 42)
+            flags = on[:, :, None].expand(b, 2, KEYS).reshape(b, 14)
+            c = torch.cat([line, flags], 1)
+            x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
+        loss = (mse_sum + self.palm_weight * palm_sum) / self.steps
+        return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err))}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model_export.scheduled", description=__doc__.splitlines()[0])
     ap.add_argument("--capture", required=True)
-    ap.add_argument("--base", required=True, help="run folder with the three networks' .final.pt and .norm.npz")
+    ap.add_argument("--base", required=True, help="run folder (posenet.final.pt + norms) or exported model file")
+    ap.add_argument("--others", default=None, help="run folder or model file for ControlNet and ContactNet")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--steps", type=int, default=12)
-    ap.add_argument("--epochs", type=int, default=3)
-    ap.add_argument("--sequences", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=45, help="frames per rollout window (45 = 1.5 s)")
+    ap.add_argument("--windows", type=int, default=6000, help="rollout windows to train on")
+    ap.add_argument("--sequences", type=int, default=450)
+    ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=2e-4)
+    ap.add_argument("--palm-weight", type=float, default=0.5)
+    ap.add_argument("--control", choices=("couch", "baseline"), default="couch")
+    ap.add_argument("--features", default=None, help="a stride-1 features.npz to reuse (model_export.dataset)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     ap.add_argument("--tiny", action="store_true", help="the base run was trained with --tiny")
     args = ap.parse_args(argv)
-    path = fine_tune(Path(args.capture), Path(args.base), Path(args.out), args.steps, args.epochs, args.sequences,
-                     args.lr, tiny=args.tiny)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    path = fine_tune(Path(args.capture), Path(args.base), Path(args.out),
+                     others=Path(args.others) if args.others else None, steps=args.steps, windows=args.windows,
+                     sequences=args.sequences, lr=args.lr, batch=args.batch, palm_weight=args.palm_weight,
+                     tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None)
     print(f"exported {path}")
     return 0
 

@@ -75,7 +75,7 @@ POSENET_OUTPUT = Layout((("J", J_SIZE), ("root_delta", ROOT_DELTA_SIZE), ("T_fut
                          ("Phi", PHASE_SIZE), ("contacts", CONTACT_LABEL_SIZE), ("goal_root", GOAL_ROOT_SIZE)))
 CONTROLNET_INPUT = Layout((("h_line", HAND_LINE_SIZE), ("phi_window", HAND_PHASE_WINDOW_SIZE)))
 CONTROLNET_OUTPUT = Layout((("h_future", 2 * 3 * len(CONTROL_OFFSETS)), ("phi_future", 2 * len(CONTROL_OFFSETS))))
-CONTACTNET_CONDITION = Layout((("occupancy", 512), ("bounds", 6)))
+CONTACTNET_CONDITION = Layout((("seat_occupancy", 512), ("chair_bounds_from_seat", 6)))
 CONTACTNET_CONTACTS = Layout((("contacts", 6), ("present", 2)))
 # Indices (into the PoseNet input) that drive the gating network: phase, current action,
 # current goal action and the hands' current local phases (from C).
@@ -252,10 +252,22 @@ def goal_root_block(root: np.ndarray, yaw: np.ndarray, goal_pos: np.ndarray, goa
 
 # ---------------------------------------------------------------- ContactNet's chair-centric frame
 
-def contactnet_condition(occupancy: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """ContactNet's condition: the cuboid's occupancy (512) in the chair frame and the chair's
-    bounding box (min xyz, max xyz) in that frame."""
-    return np.concatenate([np.ravel(occupancy), np.ravel(bounds)])
+# ContactNet looks at the chosen seat, not the whole chair: a cuboid around the seated pelvis goal
+# (chair frame, metres; x to the sitter's left, y backwards, z up from the floor) that holds every
+# place a seated or sitting-down person's palms reach. On a 3-seat sofa each seat gets its own
+# condition, so the contacts are proposed beside the sitter.
+SEAT_BOX = np.array([[-0.8, -0.75, 0.0], [0.8, 0.55, 1.3]])
+
+
+def contactnet_box(seat_xy: np.ndarray) -> np.ndarray:
+    """(2, 3) ContactNet's cuboid around a seat (the sit target's x, y in the chair frame)."""
+    return SEAT_BOX + np.array([seat_xy[0], seat_xy[1], 0.0])
+
+
+def contactnet_condition(occupancy: np.ndarray, bounds: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """ContactNet's condition: the occupancy (512) of the seat's cuboid `box` and the chair's
+    bounding box (min xyz, max xyz) relative to the cuboid's corner."""
+    return np.concatenate([np.ravel(occupancy), np.ravel(np.asarray(bounds) - np.asarray(box)[0])])
 
 
 def contacts_to_unit(contacts: np.ndarray, bounds: np.ndarray) -> np.ndarray:

@@ -246,7 +246,7 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         control = F.baseline_control(rel[None], active[None])[0]
     else:
         control = st.control if st.control is not None else np.zeros(F.CONTROL_SIZE)
-        control = _mask_control(control, active)
+        control = _anchor_control(_mask_control(control, active), st, scene, active)
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
     if st.net_j is not None:
         j_block = st.net_j
@@ -260,6 +260,24 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         F.phase_block(np.array([st.phase]))[0],
         control, cub, cyl,
     ])
+
+
+def _anchor_control(control: np.ndarray, st: State, scene: Scene, active: np.ndarray) -> np.ndarray:
+    """C as PoseNet was trained on it: key 0 is the palm relative to its contact now (in this
+    frame's root frame), and ControlNet's later keys are shifted by the same correction, fading out
+    over the second (`model_export/scheduled.py` rebuilds C the same way). Without this, key 0 is
+    ControlNet's guess of the next frame's palm and the contact cannot be read off C exactly."""
+    if not active.any():
+        return control
+    out = control.copy()
+    hands = st.joints[[JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"]]]
+    rel = (hands - np.nan_to_num(scene.contacts)) @ rot_z(st.yaw)        # world -> root frame
+    keys = out[:42].reshape(2, len(F.CONTROL_OFFSETS), 3)
+    fade = np.linspace(1.0, 0.0, len(F.CONTROL_OFFSETS))[:, None]
+    for h in np.flatnonzero(active):
+        keys[h] += (rel[h] - keys[h, 0]) * fade
+    out[:42] = keys.reshape(-1)
+    return out
 
 
 def _mask_control(control: np.ndarray, active: np.ndarray) -> np.ndarray:
@@ -484,15 +502,19 @@ def synthesize(models: Models, body: Body, scene: Scene, start: np.ndarray, star
 
 
 def sample_contacts(models: Models, field: sensors.MeshField, chair_pose: np.ndarray, n: int = 1, seed: int = 0,
-                    bounds: np.ndarray | None = None) -> np.ndarray:
-    """ContactNet proposals for a chair: (n, 2, 3) world palm targets, a NaN row where the sample
-    says that hand has no contact. Seeded: the same seed gives the same samples."""
+                    bounds: np.ndarray | None = None, seat: np.ndarray | None = None) -> np.ndarray:
+    """ContactNet proposals for the seat at `seat` (the world sit target; default: the chair
+    frame's origin, the seat centre of a one-seat chair): (n, 2, 3) world palm targets, a NaN row where the
+    sample says that hand has no contact. Seeded: the same seed gives the same samples."""
     if models.contactnet is None:
         raise ValueError(f"{models.path} holds no ContactNet")
+    pose = np.asarray(chair_pose, float)
     b = field.bounds if bounds is None else np.asarray(bounds, float)
-    cond = F.contactnet_condition(sensors.chair_occupancy(field, b), b)
+    seat_xy = np.zeros(2) if seat is None else world_to_chair(np.asarray(seat, float)[None], pose)[0, :2]
+    box = F.contactnet_box(seat_xy)
+    cond = F.contactnet_condition(sensors.chair_occupancy(field, box), b, box)
     unit, present = models.contactnet.sample(cond, n, np.random.default_rng(seed))
-    local = F.unit_to_contacts(unit.reshape(n, 2, 3).astype(np.float64), b)
-    world = chair_to_world(local.reshape(-1, 3), np.asarray(chair_pose, float)).reshape(n, 2, 3)
+    local = F.unit_to_contacts(unit.reshape(n, 2, 3).astype(np.float64), box)
+    world = chair_to_world(local.reshape(-1, 3), pose).reshape(n, 2, 3)
     world[present < 0.5] = np.nan
     return world

@@ -9,7 +9,7 @@ that the paper derives from geometry (contacts) are computed from the solved joi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -40,8 +40,12 @@ J = JOINT_INDEX
 HELDOUT_FRACTION = 0.15
 STANCE_MID = 0.3  # mid-stance of the left foot, as a fraction of the gait cycle after its landing
 ATTEMPTS = 5  # tries at leaning further towards unreachable seat contacts
-HOLD_REACH = 0.93  # a hand holds its contact only while it is within this share of the arm's length
+HOLD_REACH = 0.96  # a hand holds its contact only while it is within this share of the arm (elbow still bent ~20 deg)
 STAND_UP_RATE = 0.35
+# Sequences come in groups of VARIANTS that share subject, chair, seat, start, style and every other
+# draw, and differ only in their contacts (type, points, timing): the control signal C is then the
+# only thing that tells them apart, so PoseNet cannot guess the contact from the chair.
+VARIANTS = 3
 
 
 @lru_cache(maxsize=2)
@@ -81,6 +85,7 @@ class Plan:
     start_xy: np.ndarray
     start_yaw: float
     seed_rng: np.random.Generator = field(repr=False)
+    contact_rng: np.random.Generator = field(repr=False)
 
 
 def valid_contact_types(chair: Chair, spot_x: float) -> list[str]:
@@ -94,14 +99,15 @@ def valid_contact_types(chair: Chair, spot_x: float) -> list[str]:
             types.append("right_armrest")
         if near["left"] and near["right"]:
             types.append("both_armrests")
-    if chair.spec.family in ("sofa", "stool"):
-        types.append("seat_edge")
+    types.append("seat_edge")
     return types
 
 
 def make_plan(index: int, seed: int) -> Plan:
-    rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
-    subject = SUBJECTS[index % len(SUBJECTS)]
+    group = index // VARIANTS
+    rng = np.random.default_rng(np.random.SeedSequence([seed, group]))
+    contact_rng = np.random.default_rng(np.random.SeedSequence([seed, index, 1]))
+    subject = SUBJECTS[group % len(SUBJECTS)]
     split = "heldout" if rng.random() < HELDOUT_FRACTION else "train"
     chairs = _chairs(split)
     chair = chairs[int(rng.integers(len(chairs)))]
@@ -111,7 +117,7 @@ def make_plan(index: int, seed: int) -> Plan:
     weights = []
     for t in types:
         if t == "none":
-            weights.append(0.6)
+            weights.append(0.3)
         elif t.startswith("both") or t == "seat_edge":
             weights.append(subject.two_hand_rate * 1.6)
         elif t.startswith("left"):
@@ -119,7 +125,7 @@ def make_plan(index: int, seed: int) -> Plan:
         else:
             weights.append(1 - subject.hand_bias)
     weights_a = np.array(weights) / np.sum(weights)
-    contact_type = str(types[int(rng.choice(len(types), p=weights_a))])
+    contact_type = str(types[int(contact_rng.choice(len(types), p=weights_a))])
     style = str(SEATED_STYLES[int(rng.integers(len(SEATED_STYLES)))])
     stands_up = bool(rng.random() < STAND_UP_RATE)
     pose = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), 0.0, rng.uniform(-np.pi, np.pi)])
@@ -132,7 +138,7 @@ def make_plan(index: int, seed: int) -> Plan:
         break
     start_yaw = float(rng.uniform(-0.9, 0.9))  # relative to the first walking direction
     return Plan(subject, subject.body(), chair, pose, spot_x, contact_type, style, stands_up, start,
-                start_yaw, rng)
+                start_yaw, rng, contact_rng)
 
 
 # ---------------------------------------------------------------- sitting geometry
@@ -216,20 +222,23 @@ def contact_point(chair: Chair, side: int, kind: str, geo: SitGeometry, body: Bo
     ext = chair.seat_extent()
     px, py = geo.pelvis[0], geo.pelvis[1]
     hip_half = abs(body.offsets[J["L_Hip"], 0])
+    # Points spread continuously over the part (the whole armrest, the seat beside the hip and
+    # towards the front corner, the front edge), so that the chair does not give the contact away.
     if kind == "armrest":
         (x, z), (y0, y1) = chair.armrest_top("left" if side == 0 else "right")
-        y = rng.uniform(y0 + 0.04, min(y1 - 0.08, py + 0.04))
+        y = rng.uniform(y0 + 0.04, max(y0 + 0.05, min(y1 - 0.04, py + 0.12)))
         return np.array([x, y, z])
     if kind == "seat":
-        x = px + sign * (hip_half + rng.uniform(0.11, 0.16))
+        x = px + sign * (hip_half + rng.uniform(0.06, 0.24))
         x = float(np.clip(x, ext[0, 0] + 0.03, ext[1, 0] - 0.03))
-        y = max(py - rng.uniform(0.10, 0.22), ext[0, 1] + 0.05)
+        y = max(py - rng.uniform(-0.04, 0.26), ext[0, 1] + 0.04)
         return np.array([x, y, chair.seat_top])
     if kind == "edge":
         if chair.spec.family == "stool":
             x = ext[1, 0] - 0.015 if side == 0 else ext[0, 0] + 0.015
-            return np.array([x, py - rng.uniform(0.0, 0.08), chair.seat_top])
-        x = px + sign * rng.uniform(0.16, 0.24)
+            return np.array([x, py - rng.uniform(-0.05, 0.12), chair.seat_top])
+        x = px + sign * rng.uniform(0.06, 0.30)
+        x = float(np.clip(x, ext[0, 0] + 0.03, ext[1, 0] - 0.03))
         return np.array([x, ext[0, 1] + 0.025, chair.seat_top])
     raise ValueError(kind)
 
@@ -428,19 +437,26 @@ def generate(index: int, seed: int) -> dict:
     holds: list[Hold | None] = [None, None]
     extra_lean, extra_roll = np.zeros(n), np.zeros(n)
     arm_len = [sum(np.linalg.norm(off[J[j]]) for j in (f"{s}_Elbow", f"{s}_Wrist", f"{s}_Hand")) for s in "LR"]
+    # Contacts (which point, when) come from the sequence's own contact_rng, so the variants of a
+    # group differ in nothing else. The hand arrives before the pelvis is down (support through the
+    # sit-down) and often stays for the seated phase, as people do.
+    crng = plan.contact_rng
     for side in range(2):
         if kinds[side] is None:
             continue
         needs_hand = plan.style == "lean_forward" or side == chin_hand
-        t_arrive = t_drop0 + rng.uniform(0.65, 0.9) * drop_len
+        t_arrive = t_drop0 + crng.uniform(0.35, 0.85) * drop_len
+        hold_end = (t_rise0 + 0.4 * rise_len) if plan.stands_up else t[-1] - 0.3
         if kinds[side] == "armrest" and not needs_hand:
-            t_release = (t_rise0 + 0.4 * rise_len) if plan.stands_up else t[-1] - 0.3
-        elif kinds[side] == "armrest":
-            t_release = t_int0 + rng.uniform(0.2, 0.6)
+            t_release = hold_end
+        elif needs_hand:
+            t_release = t_int0 + crng.uniform(0.2, 0.6)
         else:
-            t_release = t_arrive + rng.uniform(1.0, 2.2)
-        holds[side] = Hold(side, kinds[side], np.zeros(3), t_arrive - rng.uniform(0.55, 0.8), t_arrive,
-                           t_release, t_release + rng.uniform(0.45, 0.7))
+            t_release = min(t_arrive + crng.uniform(0.8, 6.0), hold_end)
+        holds[side] = Hold(side, kinds[side], np.zeros(3), t_arrive - crng.uniform(0.55, 0.8), t_arrive,
+                           t_release, t_release + crng.uniform(0.45, 0.7))
+    planned = list(holds)
+    planned_release = [hd.t_release if hd is not None else 0.0 for hd in holds]
     for attempt in range(ATTEMPTS):
         controls = make_controls(extra_lean, extra_roll)
         _, trunk_p = forward_kinematics(trunk_locals(controls), controls.pelvis_pos, off)
@@ -449,11 +465,17 @@ def generate(index: int, seed: int) -> dict:
             hold = holds[side]
             if hold is None:
                 continue
+            # Each attempt fits the planned timing again (keeping the point once one was found).
+            base = planned[side] if not hold.reachable else replace(planned[side], point=hold.point, reachable=True)
             shoulder = trunk_p[:, J[("L_Shoulder", "R_Shoulder")[side]]]
-            fitted = fit_hold(hold, chair, geo, body, rng, shoulder, arm_len[side], t, keep_point=attempt > 0)
+            fitted = fit_hold(base, chair, geo, body, crng, shoulder, arm_len[side], t, keep_point=attempt > 0)
             if fitted is None:
                 short = True
             else:
+                # A seated hold that reach cuts to under 60 % of its plan: lean towards it and retry.
+                planned_len = planned_release[side] - fitted.t_arrive
+                cut = hold.kind != "armrest" and fitted.t_release - fitted.t_arrive < 0.6 * planned_len
+                short = short or (cut and attempt < ATTEMPTS - 1)
                 holds[side] = fitted
         if not short or attempt == ATTEMPTS - 1:
             break
@@ -462,10 +484,11 @@ def generate(index: int, seed: int) -> dict:
             hold = holds[side]
             if hold is None or hold.kind == "armrest":
                 continue
-            w = ramp(t, hold.t_reach0, hold.t_arrive) - ramp(t, hold.t_release, hold.t_free)
-            extra_lean += np.radians(8.0) * w
+            release = max(hold.t_release, planned_release[side])
+            w = ramp(t, hold.t_reach0, hold.t_arrive) - ramp(t, release, release + 0.5)
+            extra_lean += np.radians(5.0) * w
             if holds[1 - side] is None or holds[1 - side].kind == "armrest":
-                extra_roll += (1.0 if side == 0 else -1.0) * np.radians(6.0) * w
+                extra_roll += (1.0 if side == 0 else -1.0) * np.radians(5.0) * w
     holds = [hd if hd is not None and hd.reachable else None for hd in holds]
 
     # --- cross a leg if that is the style

@@ -127,34 +127,47 @@ def test_fine_tune_posenet_with_noise_on_j(capture: Path, tmp_path: Path) -> Non
         train_main(["all", "--capture", str(capture), "--out", str(tuned), "--init", str(base / "posenet.final.pt")])
 
 
-def test_scheduled_sampling_fine_tune(capture: Path, tmp_path: Path) -> None:
+def test_rollout_training_rebuilds_c_as_the_rollout_does(capture: Path, tmp_path: Path) -> None:
+    """The trainer's palms from J and the dataset's contacts give back the dataset's C key 0; a drift
+    moves key 0 by the drift and fades out by 1 s; a tiny fine-tune changes the weights and exports."""
     import torch
 
     from couch_addon.core.nets import load_models
-    from model_export.posenet import posenet_loss
-    from model_export.scheduled import fine_tune, rollout_loss, window_starts
+    from model_export.scheduled import fine_tune, palms, rebuilt_control, window_starts
     from model_export.train import main as train_main
+
+    seq = next(generate(i, 3) for i in range(40) if generate(i, 3)["contact_mask"].all())
+    arr = sequence_features(seq, stride=1)
+    x, y, aux = arr["posenet_x"], arr["posenet_y"], arr["posenet_aux"]
+    starts = window_starts(np.concatenate([x, x]), np.concatenate([y, y]), 5)     # one take twice
+    n = len(x)
+    assert np.array_equal(starts, np.r_[np.arange(n - 4), n + np.arange(n - 4)])  # no window across the seam
+    on = aux[:, 12:14] > 0.5
+    assert on.any(1).sum() > 20
+    xt = torch.from_numpy(x.astype(np.float64))
+    p = palms(xt[:, F.POSENET_INPUT.slice("J")], torch.from_numpy(aux[:, :6].astype(np.float64))).numpy()
+    key0 = x[:, F.POSENET_INPUT.slice("C")][:, :42].reshape(n, 2, 7, 3)[:, :, 0]
+    np.testing.assert_allclose((p - aux[:, 6:12].reshape(n, 2, 3))[on], key0[on], atol=2e-3)
+    c = xt[:, F.POSENET_INPUT.slice("C")]
+    pt = torch.from_numpy(p)
+    same = rebuilt_control(c, pt, pt, torch.from_numpy(on.astype(np.float64)))
+    assert torch.allclose(same, c)
+    drift = torch.tensor([0.05, -0.02, 0.01], dtype=torch.float64)
+    moved = rebuilt_control(c, pt + drift, pt, torch.from_numpy(on.astype(np.float64))).numpy()
+    dk = (moved - c.numpy())[:, :42].reshape(n, 2, 7, 3)
+    np.testing.assert_allclose(dk[on][:, 0], np.tile(drift.numpy(), (on.sum(), 1)), atol=1e-9)
+    np.testing.assert_allclose(dk[on][:, 6], 0.0, atol=1e-9)
+    assert np.all(dk[~on] == 0.0)
 
     base = tmp_path / "base"
     assert train_main(["all", "--capture", str(capture), "--out", str(base), "--tiny", "--epochs", "1",
                        "--no-progress", "--limit", "6"]) == 0
-    arr = sequence_features(generate(4, 2), stride=1)
-    x, y = arr["posenet_x"], arr["posenet_y"]
-    starts = window_starts(np.concatenate([x, x]), np.concatenate([y, y]), 5)     # one take twice
-    n = len(x)
-    assert np.array_equal(starts, np.r_[np.arange(n - 4), n + np.arange(n - 4)])  # no window across the seam
-    # One step of the rollout loss is the teacher-forced loss.
-    from model_export.train import make_model
-    model = make_model("posenet", True).eval()
-    xn, yn = torch.from_numpy(x[:20]), torch.from_numpy(y[:20])
-    stats = {k: torch.zeros(x.shape[1] if k.startswith("x") else y.shape[1]) for k in ("x_mean", "y_mean")}
-    stats |= {k: torch.ones(x.shape[1] if k.startswith("x") else y.shape[1]) for k in ("x_std", "y_std")}
-    idx = torch.arange(10)
-    one = rollout_loss(model, xn, yn, idx, 1, stats)
-    assert torch.allclose(one, posenet_loss(model, {"x": xn[:10], "y": yn[:10]}))
-    out = fine_tune(capture, base, tmp_path / "ss", steps=3, epochs=1, sequences=4, tiny=True, log=lambda s: None)
+    out = fine_tune(capture, base, tmp_path / "ss", steps=4, windows=8, batch=4, sequences=6, tiny=True,
+                    log=lambda s: None)
     models = load_models(out)
     assert models.posenet is not None and models.controlnet is not None and models.contactnet is not None
     a = torch.load(base / "posenet.final.pt", weights_only=False)["model"]
     b = torch.load(tmp_path / "ss" / "posenet.final.pt", weights_only=False)["model"]
     assert any(not torch.equal(a[k], b[k]) for k in a)
+    summary = json.loads((tmp_path / "ss" / "scheduled.summary.json").read_text())
+    assert summary["steps"] == 4 and np.isfinite(summary["last_palm_cm"])
