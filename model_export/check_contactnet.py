@@ -5,8 +5,9 @@
 For each seat of each held-out catalogue chair, draws samples with the numpy runtime (the same code
 the add-on runs) and measures each sampled palm position's distance to the chair surface, the part
 it lands on (nearest box), whether each hand lands on its own side of the sitter and how often a
-sample lies more than 1 cm inside the chair. Prints the figures, writes them as JSON with --json, and exits 1 when the median
-distance is 2 cm or more or fewer than 90 % of the samples land on a seat or an armrest.
+sample lies more than 1 cm inside the chair. Prints the figures, writes them as JSON with --json,
+and exits 1 when the median distance is 2 cm or more or fewer than 90 % of the samples land on a
+seat or an armrest.
 """
 
 from __future__ import annotations
