@@ -28,7 +28,6 @@ from bpy.props import BoolProperty
 from mathutils import Matrix, Vector
 
 from ..core.chair import ChairError, ChairEstimate, estimate_chair, override, sit_target
-from ..core.features import FPS
 from ..core.nets import ModelFileError, Models
 from ..core.rollout import make_scene, sample_contacts, synthesize
 from ..core.sensors import MeshField
@@ -503,6 +502,11 @@ class _Progress:
             self.workspace.status_text_set(None)
 
 
+def scene_fps(scene: bpy.types.Scene) -> float:
+    """The frame rate the scene plays at (fps / fps_base: 29.97 for NTSC), which the bake keys at."""
+    return float(scene.render.fps) / float(scene.render.fps_base or 1.0)
+
+
 class COUCH_OT_bake(_Operator):
     """Synthesise the walk-up-and-sit motion and key it onto the armature as a new action"""
 
@@ -532,26 +536,25 @@ class COUCH_OT_bake(_Operator):
         if not np.isfinite(motion.local_rot).all() or not np.isfinite(motion.pelvis).all():
             raise UserError("Synthesis produced non-finite poses: try another start point or seed.")
 
+        from ..core.resample import resample_motion
         from .bake import bake_action
 
+        fps = scene_fps(scene)
+        local_rot, pelvis = resample_motion(motion.local_rot, motion.pelvis, motion.fps, fps)
         if arm is None:
             arm = _create_body(body.height)
             names = None
         else:
             names = list(info.bone_names)
-        action = bake_action(arm, motion.local_rot, motion.pelvis, frame_start=int(s.frame_start),
+        action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
                              name=f"COUCH_{chair.name}_{s.seed}", bone_names=names)
-        first, last = int(s.frame_start), int(s.frame_start) + motion.frames - 1
+        first, last = int(s.frame_start), int(s.frame_start) + len(pelvis) - 1
         scene.frame_start = min(scene.frame_start, first)
         scene.frame_end = max(scene.frame_end, last)
         s.armature = arm
         seconds = time.perf_counter() - t0
-        self.report({"INFO"}, f"Baked {motion.frames} frames in {seconds:.1f} s onto '{arm.name}' "
-                              f"(action '{action.name}', frames {first}-{last})")
-        fps = scene.render.fps / scene.render.fps_base
-        if abs(fps - FPS) > 1e-6:
-            self.report({"WARNING"}, f"The motion is {FPS} fps but the scene plays at {fps:g} fps: set Output > "
-                                     f"Frame Rate to {FPS} to see it at its speed.")
+        self.report({"INFO"}, f"Baked {len(pelvis)} frames in {seconds:.1f} s onto '{arm.name}' "
+                              f"(action '{action.name}', frames {first}-{last} at {fps:g} fps)")
         return {"FINISHED"}
 
 

@@ -110,7 +110,8 @@ class CouchSettings(bpy.types.PropertyGroup):
         description="Frame of the first key of the bake")
     seconds: FloatProperty(
         name="Duration", default=16.0, min=1.0, max=120.0, unit="TIME_ABSOLUTE", subtype="TIME_ABSOLUTE",
-        description="Length of the synthesised motion in seconds (30 frames per second)")
+        description="Length of the synthesised motion in seconds (synthesised at 30 fps, keyed at the scene's "
+                    "frame rate)")
     body_height: FloatProperty(
         name="Body height", default=1.70, min=1.2, max=2.2, unit="LENGTH", subtype="DISTANCE",
         description="Height of the body Create body makes (a chosen armature uses its own height)")
