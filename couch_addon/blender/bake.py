@@ -4,8 +4,17 @@ Slotted actions (Blender 4.4+): the action gets a slot for the armature object a
 of F-curves; keys are written with `keyframe_points.foreach_set`, never per-key inserts. An
 existing action is never touched: every bake makes a new one and assigns it; an action the bake
 replaces that the add-on did not make gets a fake user, so saving the file does not drop it.
-The baked bones' rotation mode is set to QUATERNION (their previous Euler / axis-angle values stay
-as they were, unkeyed); nothing else on the rig changes.
+
+Takes. Every bake is a take: its action has a fake user (it survives save and reopen with no user)
+and records the rig it was made for and what made it (`couch_take_rig`, `couch_take_info`);
+`takes_for(arm)` lists them (and the rig's own action a bake replaced), `use_take` puts one back on
+the rig with its slot. Nothing is deleted: a studio removes takes it does not want itself.
+
+Rotation modes. A bone keeps its rotation mode: quaternion bones get `rotation_quaternion` keys,
+Euler bones `rotation_euler` keys in their own order (each frame's Euler the one nearest the
+previous frame's, so curves never jump by 2 pi) and axis-angle bones `rotation_axis_angle` keys. An
+action keyed before the bake therefore still means what it meant: switching the mode would make its
+Euler curves dead and the bone play the quaternion left behind. Nothing else on the rig changes.
 
 Rotation conversion. The motion is in the world: G_j, the joints' world rotations (rest = identity,
 the body's rest offsets in world axes, facing -Y), with the locals L_j = G_parent^T G_j. The rig's
@@ -34,12 +43,16 @@ from __future__ import annotations
 import bpy
 import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
-from mathutils import Matrix
+from mathutils import Euler, Matrix, Quaternion
 
 from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
 from .rig import find_rig, rest_frame, world_rotation_scale
 
 BAKE_PROPERTY = "couch_bake"
+TAKE_RIG_PROPERTY = "couch_take_rig"      # on a take: the name of the armature it was baked for
+TAKE_INFO_PROPERTY = "couch_take_info"    # on a take: what made it (chair, seed, style, seconds, fps)
+REPLACED_PROPERTY = "couch_replaced_on"   # on a user's action a bake replaced: the armature's name
+_EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:
@@ -49,6 +62,25 @@ def _continuous(q: np.ndarray) -> np.ndarray:
         flip = np.sum(q[t] * q[t - 1], -1) < 0
         q[t, flip] *= -1
     return q
+
+
+def _rotation_keys(mode: str, quats: np.ndarray) -> tuple[str, np.ndarray]:
+    """The data path and per-frame values (T, n) that key quaternions (T, 4) in a bone's rotation mode."""
+    if mode in _EULER_ORDERS:
+        out = np.empty((len(quats), 3))
+        prev = None
+        for t, q in enumerate(quats):
+            e = Quaternion(q).to_euler(mode, prev) if prev is not None else Quaternion(q).to_euler(mode)
+            out[t] = tuple(e)
+            prev = Euler(tuple(e), mode)
+        return "rotation_euler", out
+    if mode == "AXIS_ANGLE":
+        out = np.empty((len(quats), 4))
+        for t, q in enumerate(quats):
+            axis, angle = Quaternion(q).to_axis_angle()
+            out[t] = (angle, *axis)
+        return "rotation_axis_angle", out
+    return "rotation_quaternion", quats
 
 
 def _globals(local: np.ndarray) -> np.ndarray:
@@ -85,7 +117,8 @@ def _pelvis_keys(arm: bpy.types.Object, name: str, rot_arm: np.ndarray, pos_arm:
 
 
 def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarray, frame_start: int = 1,
-                name: str = "COUCH_bake", bone_names: list[str | None] | None = None) -> bpy.types.Action:
+                name: str = "COUCH_bake", bone_names: list[str | None] | None = None,
+                info: str = "") -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -125,11 +158,15 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
 
     action = bpy.data.actions.new(name)
     action[BAKE_PROPERTY] = True
+    action[TAKE_RIG_PROPERTY] = arm.name
+    action[TAKE_INFO_PROPERTY] = info
+    action.use_fake_user = True
     if arm.animation_data is None:
         arm.animation_data_create()
     previous = arm.animation_data.action
     if previous is not None and not previous.get(BAKE_PROPERTY, False):
         previous.use_fake_user = True
+        previous[REPLACED_PROPERTY] = arm.name
     slot = action.slots.new(id_type="OBJECT", name=arm.name)
     arm.animation_data.action = action
     arm.animation_data.action_slot = slot
@@ -148,9 +185,53 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
 
     for k, j in enumerate(present):
         n = names[j]
-        arm.pose.bones[n].rotation_mode = "QUATERNION"
-        key(f'pose.bones["{n}"].rotation_quaternion', quats[:, k], n)
+        path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, quats[:, k])
+        key(f'pose.bones["{n}"].{path}', values, n)
     key(f'pose.bones["{names[0]}"].location', root_loc, names[0])
     scene = bpy.context.scene
     scene.frame_end = max(scene.frame_end, frame_start + t - 1)
     return action
+
+
+def takes_for(arm: bpy.types.Object) -> list[bpy.types.Action]:
+    """The takes baked for `arm` (oldest first), then the rig's own action(s) a bake replaced."""
+    baked = [a for a in bpy.data.actions if a.get(BAKE_PROPERTY, False) and a.get(TAKE_RIG_PROPERTY) == arm.name]
+    own = [a for a in bpy.data.actions if not a.get(BAKE_PROPERTY, False) and a.get(REPLACED_PROPERTY) == arm.name]
+    return baked + own
+
+
+_REST_VALUES = {"location": (0.0, 0.0, 0.0), "rotation_quaternion": (1.0, 0.0, 0.0, 0.0),
+                "rotation_euler": (0.0, 0.0, 0.0), "rotation_axis_angle": (0.0, 0.0, 1.0, 0.0),
+                "scale": (1.0, 1.0, 1.0)}
+
+
+def _reset_keyed_channels(arm: bpy.types.Object) -> None:
+    """Put the pose channels the current action keys back to rest, so the next take does not inherit
+    values it does not key itself (an animator's hand-keyed action would otherwise play differently)."""
+    from bpy_extras.anim_utils import action_get_channelbag_for_slot
+
+    ad = arm.animation_data
+    if ad is None or ad.action is None or ad.action_slot is None:
+        return
+    bag = action_get_channelbag_for_slot(ad.action, ad.action_slot)
+    for fc in bag.fcurves if bag is not None else ():
+        path = fc.data_path
+        if not path.startswith('pose.bones["'):
+            continue
+        bone, _, prop = path[len('pose.bones["'):].partition('"].')
+        pb = arm.pose.bones.get(bone)
+        if pb is not None and prop in _REST_VALUES:
+            getattr(pb, prop)[fc.array_index] = _REST_VALUES[prop][fc.array_index]
+
+
+def use_take(arm: bpy.types.Object, action: bpy.types.Action) -> None:
+    """Play `action` on `arm`: assign it with the slot made for this object (or its only slot); the
+    channels the previous take keyed go back to rest first."""
+    if arm.animation_data is None:
+        arm.animation_data_create()
+    _reset_keyed_channels(arm)
+    arm.animation_data.action = action
+    slots = [sl for sl in action.slots if sl.target_id_type == "OBJECT"]
+    slot = next((sl for sl in slots if sl.name_display == arm.name), slots[0] if slots else None)
+    if slot is not None and arm.animation_data.action_slot != slot:
+        arm.animation_data.action_slot = slot

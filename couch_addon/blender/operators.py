@@ -547,7 +547,9 @@ class COUCH_OT_bake(_Operator):
         else:
             names = list(info.bone_names)
         action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
-                             name=f"COUCH_{chair.name}_{s.seed}", bone_names=names)
+                             name=f"COUCH_{chair.name}_{s.seed}", bone_names=names,
+                             info=f"{chair.name}, seed {s.seed}, {s.style}, {float(s.seconds):g} s at {fps:g} fps"
+                                  f"{', stand up' if s.stand_up else ''}")
         first, last = int(s.frame_start), int(s.frame_start) + len(pelvis) - 1
         scene.frame_start = min(scene.frame_start, first)
         scene.frame_end = max(scene.frame_end, last)
@@ -585,10 +587,35 @@ class COUCH_OT_render_preview(_Operator):
         return {"FINISHED"}
 
 
+class COUCH_OT_use_take(_Operator):
+    """Play this take (a baked action kept in the file) on the armature"""
+
+    bl_idname = "couch.use_take"
+    bl_label = "Use take"
+
+    action: bpy.props.StringProperty(name="Action", description="Name of the take (action) to play")
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from .bake import takes_for, use_take
+
+        s = settings(context)
+        arm = _alive(s.armature)
+        if arm is None:
+            raise UserError("No armature: pick the armature whose takes to switch in COUCH > Body.")
+        takes = takes_for(arm)
+        action = bpy.data.actions.get(self.action)
+        if action is None or action not in takes:
+            names = ", ".join(a.name for a in takes) or "none yet: press Bake"
+            raise UserError(f"'{self.action}' is not a take of '{arm.name}' (its takes: {names}).")
+        use_take(arm, action)
+        self.report({"INFO"}, f"'{arm.name}' plays take '{action.name}'")
+        return {"FINISHED"}
+
+
 classes = (
     COUCH_OT_estimate_chair, COUCH_OT_flip_front, COUCH_OT_add_start, COUCH_OT_add_contacts,
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
-    COUCH_OT_bake, COUCH_OT_render_preview,
+    COUCH_OT_bake, COUCH_OT_render_preview, COUCH_OT_use_take,
 )
 
 

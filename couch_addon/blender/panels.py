@@ -150,6 +150,28 @@ class VIEW3D_PT_couch_options(_SubPanel, bpy.types.Panel):
             _hint(layout, f"Weights: {path.name} (from the preferences)")
 
 
+class COUCH_UL_takes(bpy.types.UIList):
+    """The takes of the chosen armature (baked actions kept in the file) in Bake & Preview."""
+
+    bl_idname = "COUCH_UL_takes"
+
+    def filter_items(self, context: bpy.types.Context, data: Any, propname: str) -> tuple[list[int], list[int]]:
+        from .bake import takes_for
+
+        arm = _alive(context.scene.couch.armature)
+        keep = {a.name for a in takes_for(arm)} if arm is not None else set()
+        items = getattr(data, propname)
+        return [self.bitflag_filter_item if a.name in keep else 0 for a in items], []
+
+    def draw_item(self, context: bpy.types.Context, layout: Any, data: Any, item: Any, icon: int,
+                  active_data: Any, active_propname: str, index: int = 0, flt_flag: int = 0) -> None:
+        arm = _alive(context.scene.couch.armature)
+        playing = arm is not None and arm.animation_data is not None and arm.animation_data.action == item
+        row = layout.row(align=True)
+        row.label(text=item.name, icon="PLAY" if playing else "ACTION")
+        row.label(text=str(item.get("couch_take_info", "")))
+
+
 class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
     bl_label = "Bake & Preview"
     bl_idname = "VIEW3D_PT_couch_bake"
@@ -165,6 +187,10 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
             _hint(layout, "Pick a chair mesh")
         elif s.start is None:
             _hint(layout, "Add a start point")
+        arm = _alive(s.armature)
+        if arm is not None:
+            layout.label(text="Takes (click one to play it)")
+            layout.template_list("COUCH_UL_takes", "", bpy.data, "actions", s, "take_index", rows=3)
         layout.separator()
         layout.prop(s, "preview_path")
         row = layout.row(align=True)
@@ -174,16 +200,17 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
         layout.operator("couch.render_preview", icon="RENDER_STILL")
 
 
+lists = (COUCH_UL_takes,)
 classes = (VIEW3D_PT_couch, VIEW3D_PT_couch_chair, VIEW3D_PT_couch_start, VIEW3D_PT_couch_contacts,
            VIEW3D_PT_couch_body, VIEW3D_PT_couch_options, VIEW3D_PT_couch_bake)
 
 
 def register() -> None:
-    for cls in classes:
+    for cls in lists + classes:
         bpy.utils.register_class(cls)
 
 
 def unregister() -> None:
-    for cls in reversed(classes):
+    for cls in reversed(lists + classes):
         if getattr(cls, "is_registered", False):
             bpy.utils.unregister_class(cls)

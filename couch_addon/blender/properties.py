@@ -45,6 +45,16 @@ def _style_items() -> list[tuple[str, str, str]]:
             for s in SEATED_STYLES]
 
 
+def _take_chosen(self: bpy.types.PropertyGroup, context: bpy.types.Context) -> None:
+    """Clicking a take in the list plays it on the armature (through the operator's own checks)."""
+    if 0 <= self.take_index < len(bpy.data.actions):
+        name = bpy.data.actions[self.take_index].name
+        arm = self.armature
+        if arm is not None and (arm.animation_data is None or arm.animation_data.action is None
+                                or arm.animation_data.action.name != name):
+            bpy.ops.couch.use_take(action=name)
+
+
 def _is_mesh(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "MESH"
 
@@ -128,6 +138,9 @@ class CouchSettings(bpy.types.PropertyGroup):
     preview_animation: BoolProperty(
         name="Animation", default=False,
         description="Render the whole frame range (an .mp4 path makes a movie) instead of the current frame")
+    take_index: IntProperty(
+        name="Take", default=-1, min=-1, update=_take_chosen,
+        description="The take in the list (an index into the file's actions); choosing one plays it")
     heatmap_samples: IntProperty(
         name="Heatmap samples", default=256, min=1, max=4096,
         description="ContactNet samples the contact heatmap is made of")

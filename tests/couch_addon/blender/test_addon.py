@@ -125,12 +125,18 @@ class _Layout:
     def label(self, text: str = "", **_: Any) -> None:
         self.log["labels"].append(text)
 
+    def template_list(self, list_type: str, _id: str, data: Any, prop: str, active_data: Any, active_prop: str,
+                      **_: Any) -> None:
+        assert hasattr(bpy.types, list_type) and prop in data.bl_rna.properties, (list_type, prop)
+        assert active_prop in active_data.bl_rna.properties, active_prop
+        self.log["lists"].append(list_type)
+
     def separator(self, **_: Any) -> None:
         pass
 
 
 def _draw_all() -> dict[str, list[str]]:
-    log: dict[str, list[str]] = {"props": [], "ops": [], "labels": []}
+    log: dict[str, list[str]] = {"props": [], "ops": [], "labels": [], "lists": []}
     for cls in panels.classes:
         panel = type("P", (), {"layout": _Layout(log)})()
         cls.draw(panel, bpy.context)

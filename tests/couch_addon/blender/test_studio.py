@@ -58,3 +58,78 @@ def test_bakes_keep_their_seconds_at_the_scene_frame_rate(addon: Any) -> None:
         # 0.5 s, 29.97 fps) Blender interpolates the keys linearly, a few millimetres off.
         assert err[on_key].max(initial=0.0) < 1e-4, (fps, base, err)
         assert err.max() < 0.02, (fps, base, err)
+
+
+def _pose_at(arm: bpy.types.Object, frame: int, bones: tuple[str, ...]) -> np.ndarray:
+    bpy.context.scene.frame_set(frame)
+    return np.array([np.array(arm.pose.bones[b].matrix) for b in bones])
+
+
+def test_three_takes_survive_save_and_reopen_and_switch(addon: Any, tmp_path: Path) -> None:
+    from couch_addon.blender.bake import takes_for
+    from tests.couch_addon.blender.test_addon import _draw_all
+
+    s = addon
+    ready_scene(s, seconds=2.0)
+    for seed in range(3):
+        s.seed = seed
+        s.start.location.x += 0.3                                        # a different walk each take
+        assert bpy.ops.couch.bake() == {"FINISHED"}
+    arm = s.armature
+    names = [a.name for a in takes_for(arm)]
+    assert names == ["COUCH_Chair_0", "COUCH_Chair_1", "COUCH_Chair_2"]
+    assert "COUCH_UL_takes" in _draw_all()["lists"]
+    before = {n: (bpy.ops.couch.use_take(action=n), _pose_at(arm, 40, ("Pelvis", "L_Hand")))[1] for n in names}
+    assert np.abs(before[names[0]] - before[names[1]]).max() > 1e-3      # the takes differ
+    path = tmp_path / "takes.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    s = bpy.context.scene.couch
+    arm = s.armature
+    assert [a.name for a in takes_for(arm)] == names
+    assert all(bpy.data.actions[n].use_fake_user for n in names)
+    for n in names:
+        assert bpy.ops.couch.use_take(action=n) == {"FINISHED"}
+        assert arm.animation_data.action.name == n
+        np.testing.assert_allclose(_pose_at(arm, 40, ("Pelvis", "L_Hand")), before[n], atol=1e-6)
+    s.take_index = bpy.data.actions.find(names[1])                       # clicking the list plays it too
+    assert arm.animation_data.action.name == names[1]
+    with pytest.raises(RuntimeError, match="is not a take of"):
+        bpy.ops.couch.use_take(action="Nope")
+
+
+def test_an_euler_action_keyed_before_plays_as_before(addon: Any) -> None:
+    from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
+
+    from couch_addon.blender.bake import takes_for
+
+    s = addon
+    ready_scene(s, seconds=2.0)
+    assert bpy.ops.couch.create_body() == {"FINISHED"}
+    arm = s.armature
+    pb = arm.pose.bones["L_Shoulder"]
+    pb.rotation_mode = "XYZ"
+    arm.pose.bones["R_Elbow"].rotation_mode = "AXIS_ANGLE"
+    prior = bpy.data.actions.new("Animator_wave")
+    slot = prior.slots.new(id_type="OBJECT", name=arm.name)
+    arm.animation_data_create()
+    arm.animation_data.action, arm.animation_data.action_slot = prior, slot
+    fc = action_ensure_channelbag_for_slot(prior, slot).fcurves.new('pose.bones["L_Shoulder"].rotation_euler', index=2)
+    fc.keyframe_points.insert(1, 0.0)
+    fc.keyframe_points.insert(20, -0.5)
+    bones = ("L_Shoulder", "L_Elbow", "L_Hand")
+    before = _pose_at(arm, 20, bones)
+    assert abs(pb.rotation_euler.z + 0.5) < 1e-6
+
+    assert bpy.ops.couch.bake() == {"FINISHED"}
+    take = arm.animation_data.action
+    assert pb.rotation_mode == "XYZ" and arm.pose.bones["R_Elbow"].rotation_mode == "AXIS_ANGLE"
+    paths = {f.data_path for f in take.layers[0].strips[0].channelbags[0].fcurves}
+    assert 'pose.bones["L_Shoulder"].rotation_euler' in paths
+    assert 'pose.bones["R_Elbow"].rotation_axis_angle' in paths
+    assert 'pose.bones["L_Elbow"].rotation_quaternion' in paths
+    assert prior in takes_for(arm) and prior.use_fake_user
+
+    assert bpy.ops.couch.use_take(action=prior.name) == {"FINISHED"}
+    np.testing.assert_allclose(_pose_at(arm, 20, bones), before, atol=1e-6)
+    assert abs(pb.rotation_euler.z + 0.5) < 1e-6
