@@ -118,7 +118,7 @@ def _pelvis_keys(arm: bpy.types.Object, name: str, rot_arm: np.ndarray, pos_arm:
 
 def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarray, frame_start: int = 1,
                 name: str = "COUCH_bake", bone_names: list[str | None] | None = None,
-                info: str = "") -> bpy.types.Action:
+                info: str = "", rest_fix: np.ndarray | None = None) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -127,7 +127,10 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     the motion puts them (the bake converts rotations only, no retargeting)."""
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
     n_joints = local.shape[1]
-    names: list[str | None] = list(bone_names if bone_names is not None else find_rig(arm).bone_names)
+    if bone_names is None:
+        rig = find_rig(arm)
+        bone_names, rest_fix = rig.bone_names, rig.rest_fix
+    names: list[str | None] = list(bone_names)
     names = (names + [None] * n_joints)[:n_joints]
     missing = [n for n in names if n is not None and n not in arm.data.bones]
     if missing:
@@ -142,6 +145,8 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     d = np.einsum("ij,njk->nik", c, rest_rot)                                # D_j = C B_j
 
     glob = _globals(local)
+    if rest_fix is not None:   # G_j K_j: the motion on the rig's rest turned into SMPL's T-pose
+        glob = glob @ np.asarray(rest_fix, float)[None, :n_joints]
     rel = np.empty((t, len(present), 3, 3))
     for k, j in enumerate(present):
         a = _present_ancestor(names, j)

@@ -541,13 +541,14 @@ class COUCH_OT_bake(_Operator):
 
         fps = scene_fps(scene)
         local_rot, pelvis = resample_motion(motion.local_rot, motion.pelvis, motion.fps, fps)
+        rest_fix = None
         if arm is None:
             arm = _create_body(body.height)
             names = None
         else:
-            names = list(info.bone_names)
+            names, rest_fix = list(info.bone_names), info.rest_fix
         action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
-                             name=f"COUCH_{chair.name}_{s.seed}", bone_names=names,
+                             name=f"COUCH_{chair.name}_{s.seed}", bone_names=names, rest_fix=rest_fix,
                              info=f"{chair.name}, seed {s.seed}, {s.style}, {float(s.seconds):g} s at {fps:g} fps"
                                   f"{', stand up' if s.stand_up else ''}")
         first, last = int(s.frame_start), int(s.frame_start) + len(pelvis) - 1

@@ -37,6 +37,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from ..core.retarget_map import JOINT_ROLES, check_hierarchy, map_bones
 from ..core.skeleton import (
     FOOT_JOINT_HEIGHT_FRACTION,
     HEAD_TOP_FRACTION,
@@ -46,6 +47,8 @@ from ..core.skeleton import (
     PARENTS,
     SMPLX_NAMES,
     Body,
+    make_body,
+    rest_positions,
 )
 
 # The child a bone points at (the first one for branching joints); leaves continue their parent.
@@ -66,6 +69,8 @@ class RigInfo:
     convention: str                # "couch" (this add-on's), "smpl" or "smplx"
     prefix: str = ""               # the common bone-name prefix, e.g. "m_avg_"
     scale: float = 1.0             # the armature object's world scale (0.01 for a centimetre rig)
+    rest_fix: np.ndarray | None = None   # (24, 3, 3) K_j: the rig's rest bone j turned into SMPL's T-pose
+    palms: tuple[str | None, str | None] = (None, None)  # bones whose heads are the palms (other rigs)
 
 
 # ----------------------------------------------------------------------------------- the own rig
@@ -461,17 +466,27 @@ def _check_t_pose(arm: bpy.types.Object, pos: np.ndarray) -> None:
                        "rig as the SMPL / SMPL-X add-on makes it, or press Create SMPL body.")
 
 
-def find_rig(arm: bpy.types.Object) -> RigInfo:
+def find_rig(arm: bpy.types.Object, mapping: dict[str, str] | None = None) -> RigInfo:
     """Which bone is which SMPL joint, and the rig's rest body (see the module docstring).
-    Raises RigError with a message for the user when the armature cannot be driven."""
+    `mapping` (SMPL joint name -> bone name, "" for none; `L_Hand` / `R_Hand`: the palm bones)
+    overrides the automatic mapping of other humanoid rigs. Raises RigError with a message for the
+    user when the armature cannot be driven."""
     if arm is None or arm.type != "ARMATURE":
-        raise RigError(f"'{getattr(arm, 'name', None)}' is not an armature: pick the armature made by the SMPL or "
-                       "SMPL-X add-on, or press Create SMPL body.")
+        raise RigError(f"'{getattr(arm, 'name', None)}' is not an armature: pick a humanoid armature (SMPL, SMPL-X, "
+                       "Mixamo, Unreal mannequin, Rigify deform bones or Left/Right, .L/.R, _l/_r names), or press "
+                       "Create SMPL body.")
     conv, prefix, names = _match_bones(arm)
+    found = sum(names[j] is not None for j in _REQUIRED)
+    if mapping or found < len(_REQUIRED):
+        other = bone_mapping(arm)
+        if mapping or sum(bool(other[JOINT_NAMES[j]]) for j in _REQUIRED) > found:
+            return _find_humanoid(arm, mapping)
     missing = [f"{prefix}{_CONVENTIONS[conv][j]}" for j in _REQUIRED if names[j] is None]
     if missing:
         raise RigError(f"Armature '{arm.name}' is missing the SMPL bones {', '.join(missing)} (as {conv.upper()} "
-                       "names them). Pick the armature made by the SMPL or SMPL-X add-on, or press Create SMPL body.")
+                       "names them). Pick a humanoid armature (SMPL, SMPL-X, Mixamo, Unreal mannequin, Rigify deform "
+                       "bones or Left/Right, .L/.R, _l/_r names), map its bones in COUCH > Body > Bone mapping, or "
+                       "press Create SMPL body.")
     if conv == "smpl" and prefix == "" and HEIGHT_PROPERTY in arm:
         conv = "couch"
     _check_hierarchy(arm, names)
@@ -500,3 +515,95 @@ def find_rig(arm: bpy.types.Object) -> RigInfo:
         height = float((pos[JOINT_INDEX["Head"], 2] - pos[:, 2].min())
                        / (1.0 - HEAD_TOP_FRACTION - FOOT_JOINT_HEIGHT_FRACTION))
     return RigInfo(names, Body(offsets, height), conv, prefix, scale)
+
+
+# --------------------------------------------------------------------------- other humanoid rigs
+
+# Joints whose rest bone is turned onto SMPL's T-pose direction towards their child (limbs only: the
+# trunk keeps the rig's own shape), with that child.
+_LIMB_CHILD = {f"{s}_{a}": f"{s}_{b}" for s in "LR" for a, b in (
+    ("Collar", "Shoulder"), ("Shoulder", "Elbow"), ("Elbow", "Wrist"), ("Wrist", "Hand"),
+    ("Hip", "Knee"), ("Knee", "Ankle"), ("Ankle", "Foot"))}
+_OPTIONAL = {JOINT_INDEX["Spine1"], JOINT_INDEX["Spine2"]}  # a short spine: interpolated, folded in the bake
+
+
+def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking direction a onto direction b (3, 3)."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(np.dot(a, b))
+    if c < -0.999999:  # opposite: half a turn about any axis across a
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def bone_mapping(arm: bpy.types.Object) -> dict[str, str]:
+    """The automatic mapping of a humanoid rig as SMPL joint -> bone ("" where none; `L_Hand` /
+    `R_Hand` are the palm bones), the form the panel's mapping list edits."""
+    m = map_bones([(b.name, b.parent.name if b.parent else None) for b in arm.data.bones])
+    out = {JOINT_NAMES[j]: (n or "") for j, n in enumerate(m.joints)}
+    out["L_Hand"], out["R_Hand"] = m.palms[0] or "", m.palms[1] or ""
+    return out
+
+
+def _find_humanoid(arm: bpy.types.Object, mapping: dict[str, str] | None) -> RigInfo:
+    """A humanoid rig that is not SMPL: map its bones, read its rest pose (T or A pose, any bone axis,
+    roll and scale) and turn it onto SMPL's T-pose: K_j per limb joint (the rest compensation the
+    bake applies) and the body of the T-posed rig's own proportions."""
+    auto = bone_mapping(arm)
+    chosen = dict(auto, **(mapping or {}))
+    bad = [f"{b} (for {j})" for j, b in chosen.items() if b and b not in arm.data.bones]
+    if bad:
+        raise RigError(f"Armature '{arm.name}' has no bones {', '.join(bad)}: fix them in COUCH > Body > Bone mapping "
+                       "(Auto-map fills it in again).")
+    names: list[str | None] = [chosen.get(n) or None for n in JOINT_NAMES]
+    palms = (names[JOINT_INDEX["L_Hand"]], names[JOINT_INDEX["R_Hand"]])
+    names[JOINT_INDEX["L_Hand"]] = names[JOINT_INDEX["R_Hand"]] = None
+    missing = [f"{JOINT_ROLES[JOINT_NAMES[j]]} ({JOINT_NAMES[j]})" for j in _REQUIRED
+               if names[j] is None and j not in _OPTIONAL]
+    if missing:
+        raise RigError(f"Armature '{arm.name}' is missing bones for the {', '.join(missing)}. Set them in COUCH > "
+                       "Body > Bone mapping, or pick a humanoid rig (SMPL, SMPL-X, Mixamo, Unreal mannequin, "
+                       "Rigify deform bones or Left/Right, .L/.R, _l/_r names).")
+    wrong = check_hierarchy(names, {b.name: (b.parent.name if b.parent else None) for b in arm.data.bones})
+    if wrong:
+        raise RigError(f"Armature '{arm.name}' is not parented like a humanoid: {'; '.join(wrong)}. Fix the bone "
+                       "mapping in COUCH > Body > Bone mapping.")
+    if arm.data.bones[names[0]].use_connect:
+        raise RigError(f"Armature '{arm.name}': the pelvis bone '{names[0]}' is connected to its parent, so it "
+                       "cannot move; disconnect it in Edit Mode (Alt+P > Disconnect Bone).")
+    _, scale = world_rotation_scale(arm)
+    c = rest_frame(arm, names)
+    pos = np.full((len(JOINT_NAMES), 3), np.nan)
+    for j, n in enumerate(names):
+        if n is not None:
+            pos[j] = c @ np.array(arm.data.bones[n].head_local) * scale
+    s1, s2, s3 = JOINT_INDEX["Spine1"], JOINT_INDEX["Spine2"], JOINT_INDEX["Spine3"]
+    if names[s1] is None:
+        pos[s1] = pos[0] + (pos[s3] - pos[0]) / 3.0
+    if names[s2] is None:
+        pos[s2] = 0.5 * (pos[s1] + pos[s3])
+    for side, j in ((0, JOINT_INDEX["L_Hand"]), (1, JOINT_INDEX["R_Hand"])):
+        wrist, elbow = pos[PARENTS[j]], pos[PARENTS[PARENTS[j]]]
+        pos[j] = (c @ np.array(arm.data.bones[palms[side]].head_local) * scale if palms[side]
+                  else wrist + (wrist - elbow) / 3.0)
+    template = make_body(1.70).offsets
+    fix = np.tile(np.eye(3), (len(JOINT_NAMES), 1, 1))
+    for joint, child in _LIMB_CHILD.items():
+        j, k = JOINT_INDEX[joint], JOINT_INDEX[child]
+        fix[j] = _turn(pos[k] - pos[j], template[k])
+    offsets = np.zeros_like(pos)
+    offsets[1:] = np.einsum("nij,nj->ni", fix[PARENTS[1:]], pos[1:] - pos[PARENTS[1:]])
+    tposed = rest_positions(offsets)
+    feet = (tposed[JOINT_INDEX["L_Foot"]] + tposed[JOINT_INDEX["R_Foot"]] - tposed[JOINT_INDEX["L_Ankle"]]
+            - tposed[JOINT_INDEX["R_Ankle"]])
+    legs = [pos[JOINT_INDEX[f"{s}_Ankle"]] - pos[JOINT_INDEX[f"{s}_Hip"]] for s in "LR"]
+    if feet[1] > 0 or any(_angle_deg(leg, (0.0, 0.0, -1.0)) > _T_POSE_DEG for leg in legs):
+        raise RigError(f"Armature '{arm.name}' does not stand in its rest pose (legs down, toes forward): check the "
+                       "left / right bones in COUCH > Body > Bone mapping.")
+    height = float((tposed[JOINT_INDEX["Head"], 2] - tposed[:, 2].min())
+                   / (1.0 - HEAD_TOP_FRACTION - FOOT_JOINT_HEIGHT_FRACTION))
+    kind = map_bones([(b.name, b.parent.name if b.parent else None) for b in arm.data.bones]).kind
+    return RigInfo(names, Body(offsets, height), kind, "", scale, fix, palms)

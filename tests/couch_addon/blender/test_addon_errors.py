@@ -215,7 +215,7 @@ def test_armature_missing_bones(addon: Any) -> None:
 def test_own_rig_with_a_renamed_bone(addon: Any) -> None:
     good_setup(addon)
     assert bpy.ops.couch.create_body() == {"FINISHED"}
-    addon.armature.data.bones["L_Knee"].name = "knee_left"
+    addon.armature.data.bones["L_Knee"].name = "Bone_7"      # a name no mapping recognises ("knee_left" would be)
     expect_error(ops.COUCH_OT_bake, "L_Knee")
 
 
