@@ -191,17 +191,33 @@ def read_armature(s: Any) -> tuple[bpy.types.Object | None, Any]:
     arm = _alive(s.armature)
     if arm is None:
         return None, None
+    mapping = {it.joint: it.bone for it in s.bone_map} if s.bone_map_rig == arm.name and len(s.bone_map) else None
     try:
-        return arm, find_rig(arm)
+        return arm, find_rig(arm, mapping)
     except RigError as e:
         raise UserError(str(e)) from e
+
+
+COLLECTION_NAME = "COUCH"
+
+
+def couch_collection(context: bpy.types.Context) -> bpy.types.Collection:
+    """The scene's `COUCH` collection (made on first use) that holds the markers and the body, so
+    they can be hidden, excluded or deleted together and do not clutter the scene root."""
+    root = context.scene.collection
+    coll = next((c for c in root.children if c.get("couch_collection")), None)
+    if coll is None:
+        coll = bpy.data.collections.new(COLLECTION_NAME)
+        coll["couch_collection"] = True
+        root.children.link(coll)
+    return coll
 
 
 def _new_empty(context: bpy.types.Context, name: str, display: str, size: float) -> bpy.types.Object:
     obj = bpy.data.objects.new(name, None)
     obj.empty_display_type = display
     obj.empty_display_size = size
-    context.scene.collection.objects.link(obj)
+    couch_collection(context).objects.link(obj)
     return obj
 
 
@@ -226,6 +242,18 @@ def _undo_on_error() -> Iterator[None]:
 
 class _Operator(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        """Greyed out, with the reason as its tooltip, where it cannot run at all; bad input is
+        reported by execute() instead (a message that says what to fix)."""
+        if getattr(context, "scene", None) is None or not hasattr(context.scene, "couch"):
+            cls.poll_message_set("COUCH needs a scene (the add-on's settings live on it)")
+            return False
+        if getattr(context, "mode", "OBJECT") != "OBJECT":
+            cls.poll_message_set("COUCH works in Object Mode: press Tab (or Ctrl+Tab) to leave the current mode")
+            return False
+        return True
 
     def fail(self, message: str) -> set[str]:
         self.report({"ERROR"}, message)
@@ -462,17 +490,17 @@ class COUCH_OT_create_body(_Operator):
 
     def run(self, context: bpy.types.Context) -> set[str]:
         s = settings(context)
-        arm = _create_body(float(s.body_height))
+        arm = _create_body(float(s.body_height), couch_collection(context))
         s.armature = arm
         self.report({"INFO"}, f"Created '{arm.name}' ({s.body_height:.2f} m)")
         return {"FINISHED"}
 
 
-def _create_body(height: float) -> bpy.types.Object:
+def _create_body(height: float, collection: bpy.types.Collection | None = None) -> bpy.types.Object:
     from . import rig
 
     make = getattr(rig, "create_body", None) or rig.create_smpl_armature
-    return make(make_body(height))
+    return make(make_body(height), collection=collection)
 
 
 class _Progress:
@@ -543,7 +571,7 @@ class COUCH_OT_bake(_Operator):
         local_rot, pelvis = resample_motion(motion.local_rot, motion.pelvis, motion.fps, fps)
         rest_fix = None
         if arm is None:
-            arm = _create_body(body.height)
+            arm = _create_body(body.height, couch_collection(context))
             names = None
         else:
             names, rest_fix = list(info.bone_names), info.rest_fix
@@ -558,6 +586,12 @@ class COUCH_OT_bake(_Operator):
         seconds = time.perf_counter() - t0
         self.report({"INFO"}, f"Baked {len(pelvis)} frames in {seconds:.1f} s onto '{arm.name}' "
                               f"(action '{action.name}', frames {first}-{last} at {fps:g} fps)")
+        seated = int(motion.events[1])
+        if seated < 0 or seated >= motion.frames:
+            need = (seated if seated >= 0 else motion.frames * 2) / motion.fps + 1.0
+            self.report({"WARNING"}, f"{float(s.seconds):g} s is too short to sit down: the person only reaches "
+                                     f"the seat after about {need - 1.0:.1f} s; set Duration to {math.ceil(need):d} s "
+                                     "or more (or move the start closer).")
         return {"FINISHED"}
 
 
@@ -585,6 +619,33 @@ class COUCH_OT_render_preview(_Operator):
             raise UserError(f"Preview failed: {e}") from e
         where = files[0] if len(files) == 1 else f"{len(files)} files from {files[0]}" if files else "nothing"
         self.report({"INFO"}, f"Rendered {where} in {time.perf_counter() - t0:.1f} s")
+        return {"FINISHED"}
+
+
+class COUCH_OT_auto_map(_Operator):
+    """Fill the bone mapping list with the automatic guess for the armature (by names and hierarchy);
+    edit a row to fix a guess"""
+
+    bl_idname = "couch.auto_map"
+    bl_label = "Auto-map bones"
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from ..core.retarget_map import JOINT_ROLES
+        from .rig import bone_mapping
+
+        s = settings(context)
+        arm = _alive(s.armature)
+        if arm is None:
+            raise UserError("No armature to map: pick the armature in COUCH > Body.")
+        mapping = bone_mapping(arm)
+        s.bone_map.clear()
+        for joint, bone in mapping.items():
+            item = s.bone_map.add()
+            item.joint, item.bone = joint, bone
+        s.bone_map_rig = arm.name
+        unmapped = [JOINT_ROLES[j] for j, b in mapping.items() if not b]
+        note = f"; not found: {', '.join(unmapped)}" if unmapped else ""
+        self.report({"INFO"}, f"Mapped {len(mapping) - len(unmapped)} of {len(mapping)} joints of '{arm.name}'{note}")
         return {"FINISHED"}
 
 
@@ -616,7 +677,7 @@ class COUCH_OT_use_take(_Operator):
 classes = (
     COUCH_OT_estimate_chair, COUCH_OT_flip_front, COUCH_OT_add_start, COUCH_OT_add_contacts,
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
-    COUCH_OT_bake, COUCH_OT_render_preview, COUCH_OT_use_take,
+    COUCH_OT_bake, COUCH_OT_render_preview, COUCH_OT_use_take, COUCH_OT_auto_map,
 )
 
 

@@ -131,6 +131,32 @@ class VIEW3D_PT_couch_body(_SubPanel, bpy.types.Panel):
             _hint(layout, "No armature: Bake creates a body of this height")
 
 
+class VIEW3D_PT_couch_bone_map(_SubPanel, bpy.types.Panel):
+    bl_label = "Bone mapping"
+    bl_idname = "VIEW3D_PT_couch_bone_map"
+    bl_parent_id = "VIEW3D_PT_couch_body"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context: bpy.types.Context) -> None:
+        from ..core.retarget_map import JOINT_ROLES
+
+        s = context.scene.couch
+        layout = self.layout
+        arm = _alive(s.armature)
+        if arm is None:
+            _hint(layout, "Pick an armature to map its bones")
+            return
+        layout.operator("couch.auto_map", icon="BONE_DATA")
+        if s.bone_map_rig != arm.name or not len(s.bone_map):
+            _hint(layout, "Automatic mapping by names; press Auto-map to see and edit it")
+            return
+        col = layout.column(align=True)
+        for item in s.bone_map:
+            row = col.row(align=True)
+            row.label(text=JOINT_ROLES.get(item.joint, item.joint))
+            row.prop_search(item, "bone", arm.data, "bones", text="")
+
+
 class VIEW3D_PT_couch_options(_SubPanel, bpy.types.Panel):
     bl_label = "Options"
     bl_idname = "VIEW3D_PT_couch_options"
@@ -202,7 +228,7 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
 
 lists = (COUCH_UL_takes,)
 classes = (VIEW3D_PT_couch, VIEW3D_PT_couch_chair, VIEW3D_PT_couch_start, VIEW3D_PT_couch_contacts,
-           VIEW3D_PT_couch_body, VIEW3D_PT_couch_options, VIEW3D_PT_couch_bake)
+           VIEW3D_PT_couch_body, VIEW3D_PT_couch_bone_map, VIEW3D_PT_couch_options, VIEW3D_PT_couch_bake)
 
 
 def register() -> None:

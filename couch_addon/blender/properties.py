@@ -19,6 +19,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import (
     BoolProperty,
+    CollectionProperty,
     EnumProperty,
     FloatProperty,
     IntProperty,
@@ -65,6 +66,13 @@ def _is_armature(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
 
 def _is_empty(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "EMPTY"
+
+
+class CouchBoneMapItem(bpy.types.PropertyGroup):
+    """One row of the bone mapping: which bone of the user's rig plays an SMPL joint."""
+
+    joint: StringProperty(name="Joint", description="The SMPL joint (L_Hand / R_Hand: the palm bone, never keyed)")
+    bone: StringProperty(name="Bone", description="The rig's bone that plays this joint (empty: none)")
 
 
 class CouchSettings(bpy.types.PropertyGroup):
@@ -138,6 +146,11 @@ class CouchSettings(bpy.types.PropertyGroup):
     preview_animation: BoolProperty(
         name="Animation", default=False,
         description="Render the whole frame range (an .mp4 path makes a movie) instead of the current frame")
+    bone_map: CollectionProperty(
+        type=CouchBoneMapItem, name="Bone mapping",
+        description="Which bone of the armature plays each SMPL joint (Auto-map fills it; used for this armature)")
+    bone_map_rig: StringProperty(
+        name="Mapped armature", description="The armature the bone mapping was made for")
     take_index: IntProperty(
         name="Take", default=-1, min=-1, update=_take_chosen,
         description="The take in the list (an index into the file's actions); choosing one plays it")
@@ -160,7 +173,7 @@ class CouchPreferences(bpy.types.AddonPreferences):
             col.label(text=f"Using the shipped model file: {DEFAULT_WEIGHTS.name}", icon="INFO")
 
 
-classes = (CouchSettings, CouchPreferences)
+classes = (CouchBoneMapItem, CouchSettings, CouchPreferences)
 
 
 def register() -> None:

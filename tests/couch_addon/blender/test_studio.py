@@ -133,3 +133,46 @@ def test_an_euler_action_keyed_before_plays_as_before(addon: Any) -> None:
     assert bpy.ops.couch.use_take(action=prior.name) == {"FINISHED"}
     np.testing.assert_allclose(_pose_at(arm, 20, bones), before, atol=1e-6)
     assert abs(pb.rotation_euler.z + 0.5) < 1e-6
+
+
+def test_mapping_list_collection_poll_and_short_bake_warning(addon: Any) -> None:
+    from couch_addon.blender import operators as ops
+    from tests.couch_addon.blender.test_addon import _draw_all
+    from tests.couch_addon.blender.test_addon_errors import _call
+    from tests.couch_addon.blender.test_humanoid_rigs import humanoid_rig
+    from tests.couch_addon.core.test_retarget_map import MIXAMO
+
+    s = addon
+    ready_scene(s, seconds=1.5)
+    arm = humanoid_rig(MIXAMO, a_pose=True, name="Studio")
+    s.armature = arm
+    assert bpy.ops.couch.auto_map() == {"FINISHED"}
+    rows = {it.joint: it.bone for it in s.bone_map}
+    assert len(rows) == 24 and rows["L_Hip"] == "mixamorig:LeftUpLeg" and rows["L_Hand"] == "mixamorig:LeftHandMiddle1"
+    assert s.bone_map_rig == "Studio" and "bone" in _draw_all()["props"]
+    next(it for it in s.bone_map if it.joint == "L_Knee").bone = "mixamorig:Nope"
+    with pytest.raises(RuntimeError, match=r"no bones mixamorig:Nope \(for L_Knee\)"):
+        bpy.ops.couch.bake()
+    next(it for it in s.bone_map if it.joint == "L_Knee").bone = "mixamorig:LeftLeg"
+    result, reports = _call(ops.COUCH_OT_bake)
+    assert result == {"FINISHED"}
+    warnings = [text for kind, text in reports if kind == {"WARNING"}]
+    assert len(warnings) == 1 and "too short to sit down" in warnings[0], reports
+    need = int(warnings[0].split("set Duration to ")[1].split(" s")[0])
+    assert 3 <= need <= 20, warnings
+    coll = bpy.data.collections["COUCH"]
+    assert {"COUCH_start", "COUCH_contact_L", "COUCH_contact_R"} <= {o.name for o in coll.objects}
+    assert "COUCH_start" not in bpy.context.scene.collection.objects      # not in the scene root
+    s.seconds = float(need)
+    result, reports = _call(ops.COUCH_OT_bake)
+    assert result == {"FINISHED"} and not [t for k, t in reports if k == {"WARNING"}], reports
+
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        for op in ops.classes:
+            module, name = op.bl_idname.split(".")
+            assert not getattr(getattr(bpy.ops, module), name).poll(), op.bl_idname
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert all(getattr(bpy.ops.couch, op.bl_idname.split(".")[1]).poll() for op in ops.classes)
