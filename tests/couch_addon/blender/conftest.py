@@ -18,6 +18,8 @@ def addon(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Any:
 
     monkeypatch.setenv("BLENDER_USER_RESOURCES", str(tmp_path / "blender_user"))
     bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = 30, 1.0   # the empty file plays at 24: tests count 30 fps frames
     couch_addon.register()
     yield bpy.context.scene.couch
     entry = bpy.context.preferences.addons.get(models_cache.ADDON_PACKAGE)

@@ -62,16 +62,16 @@ def test_register_unregister_removes_everything(addon: Any) -> None:
         assert cls.bl_space_type == "VIEW_3D" and cls.bl_region_type == "UI" and cls.bl_category == "COUCH"
         assert cls.poll(bpy.context)
     assert {c.bl_label for c in panels.classes[1:]} == {"Chair", "Start", "Contacts", "Body", "Options",
-                                                         "Bake & Preview"}
+                                                         "Bake & Preview", "Bone mapping"}
     for op in ("create_body", "snap_contacts", "sample_contacts", "heatmap", "bake", "render_preview",
-               "estimate_chair", "add_start", "add_contacts", "flip_front"):
+               "estimate_chair", "add_start", "add_contacts", "flip_front", "use_take", "auto_map"):
         assert hasattr(bpy.types, f"COUCH_OT_{op}"), op
         assert getattr(bpy.types, f"COUCH_OT_{op}").bl_options == {"REGISTER", "UNDO"}
     assert properties.CouchPreferences.is_registered and properties.CouchSettings.is_registered
     couch_addon.unregister()
     assert not hasattr(bpy.types.Scene, "couch")
     assert not any(hasattr(bpy.types, n) for n in names + ["COUCH_OT_bake"])
-    assert not any(c.is_registered for c in (*properties.classes, *ops.classes, *panels.classes))
+    assert not any(c.is_registered for c in (*properties.classes, *ops.classes, *panels.classes, *panels.lists))
     with pytest.raises(AttributeError):
         bpy.ops.couch.bake()
     couch_addon.register()  # and back (the fixture unregisters again)
