@@ -348,7 +348,13 @@ def estimate_chair(vertices: np.ndarray, faces: np.ndarray) -> ChairEstimate:
     rectangular = seat.area / max(rect_area, 1e-12) > SNAP_RECTANGULARITY
 
     # Surface rising above the seat, near it: the backrest (and armrests, which cancel).
-    centre0 = pts[:, :2].mean(0)
+    # The seat's area-weighted centroid, not its vertex mean: a seat triangulated unevenly (a fan,
+    # a boolean cut, a dense edge) would pull a vertex mean towards its dense side and swamp the
+    # backrest's signal.
+    seat_area = 0.5 * np.linalg.norm(np.cross(seat.faces[:, 1] - seat.faces[:, 0], seat.faces[:, 2] - seat.faces[:, 0]),
+                                     axis=1)
+    centre0 = ((seat.faces[:, :, :2].mean(1) * seat_area[:, None]).sum(0) / max(float(seat_area.sum()), 1e-12)
+               if seat_area.sum() > 0 else pts[:, :2].mean(0))
     reach = 0.5 * float(np.linalg.norm(np.ptp(pts[:, :2], 0))) + BACK_REACH
     rise = samples[:, 2] - seat.height
     d = samples[:, :2] - centre0
