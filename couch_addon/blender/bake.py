@@ -124,7 +124,8 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
 
     `bone_names` gives the bone per SMPL joint (None: the rig has none, skipped); by default
     `find_rig(arm).bone_names`. Synthesise for `find_rig(arm).body` so the rig's joints land where
-    the motion puts them (the bake converts rotations only, no retargeting)."""
+    the motion puts them. `rest_fix` ((24, 3, 3), `find_rig(arm).rest_fix` for non-SMPL humanoids)
+    turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`)."""
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
     n_joints = local.shape[1]
     if bone_names is None:
