@@ -19,6 +19,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import (
     BoolProperty,
+    CollectionProperty,
     EnumProperty,
     FloatProperty,
     IntProperty,
@@ -45,6 +46,16 @@ def _style_items() -> list[tuple[str, str, str]]:
             for s in SEATED_STYLES]
 
 
+def _take_chosen(self: bpy.types.PropertyGroup, context: bpy.types.Context) -> None:
+    """Clicking a take in the list plays it on the armature (through the operator's own checks)."""
+    if 0 <= self.take_index < len(bpy.data.actions):
+        name = bpy.data.actions[self.take_index].name
+        arm = self.armature
+        if arm is not None and (arm.animation_data is None or arm.animation_data.action is None
+                                or arm.animation_data.action.name != name):
+            bpy.ops.couch.use_take(action=name)
+
+
 def _is_mesh(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "MESH"
 
@@ -55,6 +66,13 @@ def _is_armature(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
 
 def _is_empty(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "EMPTY"
+
+
+class CouchBoneMapItem(bpy.types.PropertyGroup):
+    """One row of the bone mapping: which bone of the user's rig plays an SMPL joint."""
+
+    joint: StringProperty(name="Joint", description="The SMPL joint (L_Hand / R_Hand: the palm bone, never keyed)")
+    bone: StringProperty(name="Bone", description="The rig's bone that plays this joint (empty: none)")
 
 
 class CouchSettings(bpy.types.PropertyGroup):
@@ -110,7 +128,8 @@ class CouchSettings(bpy.types.PropertyGroup):
         description="Frame of the first key of the bake")
     seconds: FloatProperty(
         name="Duration", default=16.0, min=1.0, max=120.0, unit="TIME_ABSOLUTE", subtype="TIME_ABSOLUTE",
-        description="Length of the synthesised motion in seconds (30 frames per second)")
+        description="Length of the synthesised motion in seconds (synthesised at 30 fps, keyed at the scene's "
+                    "frame rate)")
     body_height: FloatProperty(
         name="Body height", default=1.70, min=1.2, max=2.2, unit="LENGTH", subtype="DISTANCE",
         description="Height of the body Create body makes (a chosen armature uses its own height)")
@@ -127,6 +146,14 @@ class CouchSettings(bpy.types.PropertyGroup):
     preview_animation: BoolProperty(
         name="Animation", default=False,
         description="Render the whole frame range (an .mp4 path makes a movie) instead of the current frame")
+    bone_map: CollectionProperty(
+        type=CouchBoneMapItem, name="Bone mapping",
+        description="Which bone of the armature plays each SMPL joint (Auto-map fills it; used for this armature)")
+    bone_map_rig: StringProperty(
+        name="Mapped armature", description="The armature the bone mapping was made for")
+    take_index: IntProperty(
+        name="Take", default=-1, min=-1, update=_take_chosen,
+        description="The take in the list (an index into the file's actions); choosing one plays it")
     heatmap_samples: IntProperty(
         name="Heatmap samples", default=256, min=1, max=4096,
         description="ContactNet samples the contact heatmap is made of")
@@ -146,7 +173,7 @@ class CouchPreferences(bpy.types.AddonPreferences):
             col.label(text=f"Using the shipped model file: {DEFAULT_WEIGHTS.name}", icon="INFO")
 
 
-classes = (CouchSettings, CouchPreferences)
+classes = (CouchBoneMapItem, CouchSettings, CouchPreferences)
 
 
 def register() -> None:

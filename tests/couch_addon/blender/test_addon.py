@@ -62,16 +62,16 @@ def test_register_unregister_removes_everything(addon: Any) -> None:
         assert cls.bl_space_type == "VIEW_3D" and cls.bl_region_type == "UI" and cls.bl_category == "COUCH"
         assert cls.poll(bpy.context)
     assert {c.bl_label for c in panels.classes[1:]} == {"Chair", "Start", "Contacts", "Body", "Options",
-                                                         "Bake & Preview"}
+                                                         "Bake & Preview", "Bone mapping"}
     for op in ("create_body", "snap_contacts", "sample_contacts", "heatmap", "bake", "render_preview",
-               "estimate_chair", "add_start", "add_contacts", "flip_front"):
+               "estimate_chair", "add_start", "add_contacts", "flip_front", "use_take", "auto_map"):
         assert hasattr(bpy.types, f"COUCH_OT_{op}"), op
         assert getattr(bpy.types, f"COUCH_OT_{op}").bl_options == {"REGISTER", "UNDO"}
     assert properties.CouchPreferences.is_registered and properties.CouchSettings.is_registered
     couch_addon.unregister()
     assert not hasattr(bpy.types.Scene, "couch")
     assert not any(hasattr(bpy.types, n) for n in names + ["COUCH_OT_bake"])
-    assert not any(c.is_registered for c in (*properties.classes, *ops.classes, *panels.classes))
+    assert not any(c.is_registered for c in (*properties.classes, *ops.classes, *panels.classes, *panels.lists))
     with pytest.raises(AttributeError):
         bpy.ops.couch.bake()
     couch_addon.register()  # and back (the fixture unregisters again)
@@ -125,12 +125,22 @@ class _Layout:
     def label(self, text: str = "", **_: Any) -> None:
         self.log["labels"].append(text)
 
+    def prop_search(self, data: Any, name: str, search_data: Any, search_prop: str, **_: Any) -> None:
+        assert name in data.bl_rna.properties and search_prop in search_data.bl_rna.properties, (name, search_prop)
+        self.log["props"].append(name)
+
+    def template_list(self, list_type: str, _id: str, data: Any, prop: str, active_data: Any, active_prop: str,
+                      **_: Any) -> None:
+        assert hasattr(bpy.types, list_type) and prop in data.bl_rna.properties, (list_type, prop)
+        assert active_prop in active_data.bl_rna.properties, active_prop
+        self.log["lists"].append(list_type)
+
     def separator(self, **_: Any) -> None:
         pass
 
 
 def _draw_all() -> dict[str, list[str]]:
-    log: dict[str, list[str]] = {"props": [], "ops": [], "labels": []}
+    log: dict[str, list[str]] = {"props": [], "ops": [], "labels": [], "lists": []}
     for cls in panels.classes:
         panel = type("P", (), {"layout": _Layout(log)})()
         cls.draw(panel, bpy.context)
