@@ -234,9 +234,9 @@ def control_active(i: int, st: State, scene: Scene, track: Track) -> np.ndarray:
 
 
 def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndarray,
-                  baseline: bool = False) -> np.ndarray:
+                  baseline: bool = False, control: np.ndarray | None = None) -> np.ndarray:
     """X_i in the PoseNet input layout, the trajectory and goal from the track; `active` from
-    `control_active`."""
+    `control_active`; `control` is C_i (ControlNet's output of the previous frame), default st.control."""
     idx, root, yaw, action = track.window(i)
     frames = np.array([PIVOT_FRAME])
     goal_dir = facing_direction(track.goal_yaw[idx])
@@ -245,7 +245,8 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         rel = (rot_z(st.yaw).T @ (hands - np.nan_to_num(scene.contacts)).T).T
         control = F.baseline_control(rel[None], active[None])[0]
     else:
-        control = st.control if st.control is not None else np.zeros(F.CONTROL_SIZE)
+        control = control if control is not None else st.control
+        control = control if control is not None else np.zeros(F.CONTROL_SIZE)
         control = _anchor_control(_mask_control(control, active), st, scene, active)
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
     if st.net_j is not None:
@@ -398,11 +399,16 @@ def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_y
     out: dict[str, list] = {k: [] for k in keys}
     for i in range(frames):
         active = control_active(i, st, scene, track)
+        # ControlNet at frame i plans C+_{i+1}, which PoseNet uses at frame i+1; at frame i it uses
+        # the plan made one frame earlier (C_i, as in training), or this one on the first frame.
+        control = st.control
         if not baseline and models.controlnet is not None and active.any():
             st = controlnet_step(models, st, scene, active)
+            control = st.control if control is None else control
         else:
             st.history_hand_phase = st.history_hand_phase[-PIVOT_FRAME:] + [np.zeros(2)]
-        y = models.posenet(clip_to_data(models, posenet_input(i, st, scene, track, active, baseline)))
+        x = posenet_input(i, st, scene, track, active, baseline, control)
+        y = models.posenet(clip_to_data(models, x))
         st = apply_output(i, st, y, body, track)
         for k, v in zip(keys, (st.joints, st.glob_rot, st.local_rot, st.root, st.yaw, st.phase,
                                st.history_hand_phase[-1], st.sitting, st.labels), strict=True):

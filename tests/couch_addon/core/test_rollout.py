@@ -151,3 +151,24 @@ def test_seated_styles_change_only_the_seated_pose(models, chair_scene) -> None:
     assert np.abs(last["idle"][[10, 11], 2] - body.rest_joints[10, 2]).max() < 0.01
     with pytest.raises(ValueError, match="seated style"):
         synthesize(models, body, scene, start, yaw, seconds=1.0, style="handstand")
+
+
+def test_the_raw_palm_follows_its_contact(models, chair_scene) -> None:
+    """The paper's central claim, on the raw networks (no lock): moving a contact 10 cm along the
+    seat moves the palm's closest approach with it (at least 7 cm), and the palm gets near it."""
+    chair, field, body, pose, goal = chair_scene
+    start = _start(pose, (0.6, -2.5))
+    ext = chair.seat_extent()
+    base = np.array([ext[1, 0] - 0.06, ext[0, 1] + 0.12, chair.seat_top])   # the sitter's left, on the seat
+    closest = []
+    for dx in (0.0, -0.10):
+        contact = chair_to_world((base + [0.0, dx, 0.0])[None], pose)[0]
+        scene = make_scene(field, pose, goal, np.stack([contact, [np.nan] * 3]))
+        out = rollout(models, body, scene, start, float(yaw_of_direction(goal[:2] - start)), 330)
+        palm = out["joints"][:, 22]
+        closest.append((palm[np.argmin(np.linalg.norm(palm - contact, axis=-1))], contact))
+    (p0, c0), (p1, c1) = closest
+    shift = c1 - c0
+    moved = float((p1 - p0) @ shift / np.linalg.norm(shift))
+    assert moved > 0.07, f"the palm moved {moved * 100:.1f} cm for a 10 cm shift of its contact"
+    assert np.linalg.norm(p1 - c1) < 0.08 and np.linalg.norm(p0 - c0) < 0.08
