@@ -25,11 +25,11 @@ import numpy as np
 
 from couch_addon.core.metrics import trunk_lean_deg
 from couch_addon.core.skeleton import JOINT_INDEX
-from model_export import capture_report
-from model_export.capture_format import events, iter_sequences
-from model_export.render_strip import render_compare_sit, render_strip, render_trajectory
-from model_export.synth.__main__ import synthesize
-from model_export.to_bvh import sequence_to_bvh
+from model_export.data import capture_report
+from model_export.data.capture_format import events, iter_sequences
+from model_export.data.render_strip import render_compare_sit, render_strip, render_trajectory
+from model_export.data.synth.__main__ import synthesize
+from model_export.data.to_bvh import sequence_to_bvh
 
 
 def sit_curve(pelvis: np.ndarray, neck: np.ndarray, fps: float) -> dict[str, np.ndarray]:
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             c = sit_curve(j[:, 0], j[:, JOINT_INDEX["Neck"]], 30.0)
             curves[name] = {k: v[a:b] for k, v in c.items()}
     try:
-        from model_export.reference_mocap import load_reference_take
+        from model_export.data.reference_mocap import load_reference_take
 
         ref = load_reference_take()
         curves["CMU 143_18 (real)"] = sit_curve(ref["joints"]["Pelvis"], ref["joints"]["Neck"], ref["fps"])

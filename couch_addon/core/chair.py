@@ -18,7 +18,7 @@ nothing about its orientation or origin can be assumed. `estimate_chair` finds:
 The canonical frame (see procedural_chairs.py): origin on the floor under the seat centre, the
 sitter faces -Y, Z up, so the world front is rot_z(yaw) @ (0, -1, 0) for the pose (x, y, z, yaw).
 
-`sit_target` reimplements the capture's seated-pelvis rule (model_export/synth/sequence.py,
+`sit_target` reimplements the capture's seated-pelvis rule (model_export/data/synth/sequence.py,
 `sit_geometry`) on a MeshField: the pelvis joint PELVIS_SEAT_CLEARANCE_FRACTION * height above the
 seat top, as deep as the backrest allows (0.085 * height clear of it) and no deeper than the thigh
 allows.

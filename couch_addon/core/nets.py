@@ -1,6 +1,6 @@
 """Numpy inference of the exported networks (PoseNet, ControlNet, ContactNet) inside Blender.
 
-The model file is written by `model_export/export.py` (its docstring lists the keys); this module
+The model file is written by `model_export/training/export.py` (its docstring lists the keys); this module
 must compute the same functions as the torch modules in `model_export/{posenet,controlnet,contactnet}.py`
 (tests check 1e-5). Everything runs in float32 with weights transposed once at load, so each layer
 is one ``h @ W`` call. PoseNet blends expert *outputs* per layer, Σ_k α_k (h W_k + b_k), with all
@@ -227,7 +227,7 @@ class Models:
 
 
 _RUNTIMES = {"posenet": PoseNetRuntime, "controlnet": ControlNetRuntime, "contactnet": ContactNetRuntime}
-_FIX = ("export the models with model_export.export.export_models, or reinstall the add-on "
+_FIX = ("export the models with model_export.training.export.export_models, or reinstall the add-on "
         "(its couch_addon/weights/ folder ships the model file)")
 
 

@@ -52,7 +52,7 @@ PIVOT_FRAME = 30
 SIT = np.array([0.0, 0.0, 1.0])
 
 # The track's timing and shape, from the capture (medians over 200 sequences, /tmp-free: rerun
-# `model_export.evaluate` to see them again): the root is 0.38 m in front of the seated pelvis when
+# `model_export.evaluation.evaluate` to see them again): the root is 0.38 m in front of the seated pelvis when
 # the sit-down starts, moves back onto it between 0.2 and 1.33 s, the phase goes 0 -> 1 in 1.4 s.
 SIT_BACKUP = 0.38
 SIT_ROOT_START, SIT_ROOT_END = 6, 40          # frames after sit start
@@ -444,8 +444,9 @@ def style_offsets(style: str) -> np.ndarray | None:
         _STYLE_CACHE["offsets"] = load_style_offsets()
     offsets = _STYLE_CACHE["offsets"]
     if style not in offsets:
-        raise ValueError(f"seated style {style!r} needs weights/seated_styles.npz (python -m model_export.styles), "
-                         "which is missing; use the 'network' style or reinstall the add-on")
+        raise ValueError(f"seated style {style!r} needs weights/seated_styles.npz "
+                         "(python -m model_export.training.styles), which is missing; "
+                         "use the 'network' style or reinstall the add-on")
     return offsets[style]
 
 

@@ -3,7 +3,7 @@
 The shipped PoseNet is not conditioned on a style: seated, it gives the capture's average sit.
 A style is the capture's mean seated pose of that style relative to the mean over all styles,
 one rotation per joint (the pelvis's in the heading frame); `apply_style` eases it in a second
-after the body is seated and out before it stands up. `model_export.styles` measures the offsets
+after the body is seated and out before it stands up. `model_export.training.styles` measures the offsets
 from a capture and writes `weights/seated_styles.npz`; "network" leaves the pose as it is.
 """
 

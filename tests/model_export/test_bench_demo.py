@@ -24,7 +24,8 @@ def run(args: list[str], tmp_path: Path, timeout: float = 300) -> str:
 
 def test_bench_prints_positive_numbers(tmp_path: Path) -> None:
     pytest.importorskip("bpy")
-    out = run(["model_export.bench", "--seconds", "2", "--repeats", "1", "--frames", "100", "--blender"], tmp_path)
+    out = run(["model_export.evaluation.bench", "--seconds", "2", "--repeats", "1", "--frames", "100", "--blender"],
+              tmp_path)
     values = dict(re.findall(r"^(\w+): (\S+)$", out, re.M))
     for name in ("rollout_fps", "rollout_16s_seconds", "field_build_seconds", "nets_fps", "posenet_fps",
                  "controlnet_fps", "bake_16s_seconds", "bake_16s_cold_seconds"):

@@ -14,7 +14,7 @@ bpy = pytest.importorskip("bpy")
 from couch_addon.blender.bake import bake_action  # noqa: E402
 from couch_addon.blender.rig import create_smpl_armature  # noqa: E402
 from couch_addon.core.skeleton import JOINT_NAMES, make_body  # noqa: E402
-from model_export.synth.sequence import generate  # noqa: E402
+from model_export.data.synth.sequence import generate  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

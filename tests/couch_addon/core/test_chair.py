@@ -18,7 +18,7 @@ from couch_addon.core.chair import (
 )
 from couch_addon.core.procedural_chairs import _BOX_FACES, catalogue, chair_to_world, world_to_chair
 from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body, rot_x
-from model_export.synth.sequence import sit_geometry
+from model_export.data.synth.sequence import sit_geometry
 
 CHAIRS = catalogue("train") + catalogue("heldout")
 

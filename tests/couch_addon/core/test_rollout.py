@@ -15,7 +15,7 @@ from couch_addon.core.procedural_chairs import catalogue, chair_to_world, world_
 from couch_addon.core.rollout import make_scene, plan_track, rollout, sample_contacts, synthesize
 from couch_addon.core.sensors import MeshField
 from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body, yaw_of_direction
-from model_export.stress import stress
+from model_export.evaluation.stress import stress
 
 WEIGHTS = Path(__file__).resolve().parents[3] / "couch_addon" / "weights" / "couch_models.npz"
 

@@ -1,0 +1,166 @@
+"""Run-time speed of the add-on's synthesis on one core: the rollout, the networks, the Blender bake.
+
+    python -m model_export.evaluation.bench [--model couch_addon/weights/couch_models.npz] [--chair heldout_003]
+                                 [--seconds 16] [--repeats 3] [--blender]
+
+Prints ``name: value`` lines:
+
+- ``rollout_fps``: frames per second of `rollout.synthesize` (sensors, PoseNet and ControlNet every
+  frame, contact lock off) for a `--seconds` clip on a held-out chair with ContactNet contacts,
+  after a warm-up; best of `--repeats`. Also ``rollout_16s_seconds`` (the clip's wall time) and
+  ``field_build_seconds`` (the chair's MeshField, once per chair).
+- ``nets_fps``: one PoseNet call plus one ControlNet step, batch 1 (`model_export.evaluation.bench_nets`),
+  with ``posenet_fps`` and ``controlnet_fps``.
+- with ``--blender``: ``bake_16s_seconds``, the wall time from contacts to keys inside the bpy
+  module (Sample contacts, then Bake: chair estimate, rollout, keying the action), through the
+  operators `bpy.ops.couch.sample_contacts` and `bpy.ops.couch.bake` when the add-on registers,
+  else the same steps called directly (`sample_contacts`, `synthesize`, `bake.bake_action`); warm
+  (the model file and the chair's field cached by a first bake), best of `--repeats`, and
+  ``bake_16s_cold_seconds`` for the first one. ``bake_path`` says which path ran.
+
+One thread: OMP/OpenBLAS/MKL are limited to one thread through their environment variables,
+set here before numpy is imported (so run this as its own process, as above).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECLIB_MAXIMUM_THREADS",
+             "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported: BLAS reads these once
+
+import argparse  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from couch_addon.core.nets import Models, load_models  # noqa: E402
+from couch_addon.core.procedural_chairs import Chair, chair_by_id, chair_to_world  # noqa: E402
+from couch_addon.core.rollout import make_scene, sample_contacts, synthesize  # noqa: E402
+from couch_addon.core.sensors import MeshField  # noqa: E402
+from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body  # noqa: E402
+from model_export.evaluation import bench_nets  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_MODEL = ROOT / "couch_addon" / "weights" / "couch_models.npz"
+DEFAULT_CHAIR = "heldout_003"
+POSE = np.array([0.0, 0.0, 0.0, 0.0])
+START, START_YAW = np.array([0.5, -3.0]), np.pi     # 3 m in front of the chair, facing it
+BODY_HEIGHT = 1.75
+
+
+def _seat_goal(chair: Chair, height: float) -> np.ndarray:
+    """The seated pelvis target in the world: 5 cm behind the seat centre (as the rollout tests)."""
+    local = np.array([[0.0, 0.05, chair.seat_top + PELVIS_SEAT_CLEARANCE_FRACTION * height]])
+    return chair_to_world(local, POSE)[0]
+
+
+def bench_rollout(models: Models, chair: Chair, seconds: float, repeats: int) -> dict[str, float]:
+    """rollout_fps and friends for one held-out chair (see the module docstring)."""
+    v, f, _ = chair.mesh()
+    t0 = time.perf_counter()
+    field = MeshField(v, f)
+    build = time.perf_counter() - t0
+    body = make_body(BODY_HEIGHT)
+    contacts = sample_contacts(models, field, POSE, n=1, seed=0)[0]
+    scene = make_scene(field, POSE, _seat_goal(chair, body.height), contacts)
+    synthesize(models, body, scene, START, START_YAW, seconds=2.0, contact_lock=False)  # warm-up
+    best, frames = float("inf"), 0
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        motion = synthesize(models, body, scene, START, START_YAW, seconds=seconds, contact_lock=False)
+        best = min(best, time.perf_counter() - t0)
+        frames = motion.frames
+    return {"rollout_fps": frames / best, "rollout_16s_seconds": best * 16.0 / seconds,
+            "field_build_seconds": build}
+
+
+# ---------------------------------------------------------------- inside Blender
+
+def _operators_ready() -> bool:
+    import bpy
+
+    return hasattr(bpy.types.Scene, "couch") and hasattr(bpy.types, "COUCH_OT_bake")
+
+
+def bench_blender(chair_id: str, seconds: float, repeats: int, model: Path) -> dict[str, float | str]:
+    """bake_16s_seconds (warm, best of `repeats`) and bake_16s_cold_seconds in the bpy module."""
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="couch_bench_blender_"))
+    import bpy
+
+    from couch_addon.blender.demo_scene import build_demo_scene, ensure_registered
+
+    try:
+        ensure_registered()
+    except Exception as exc:  # noqa: BLE001 - the direct path still measures the same work
+        print(f"(add-on not registered: {exc}; timing the direct calls)")
+    if _operators_ready() and model == DEFAULT_MODEL:
+        build_demo_scene(chair_id=chair_id)
+        s = bpy.context.scene.couch
+        s.seconds = seconds
+
+        def run() -> None:
+            s.contact_sample = 0
+            if bpy.ops.couch.sample_contacts() != {"FINISHED"} or bpy.ops.couch.bake() != {"FINISHED"}:
+                raise RuntimeError("bpy.ops.couch.sample_contacts / bake did not finish (see the report above)")
+        path = "operators"
+    else:
+        from couch_addon.blender.bake import bake_action
+        from couch_addon.blender.rig import create_smpl_armature
+
+        bpy.ops.wm.read_homefile(use_empty=True)
+        chair = chair_by_id(chair_id)
+        body = make_body(BODY_HEIGHT)
+        arm = create_smpl_armature(body)
+        models = load_models(model)
+        v, f, _ = chair.mesh()
+        cache: dict[str, MeshField] = {}
+
+        def run() -> None:
+            field = cache.get("field") or cache.setdefault("field", MeshField(v, f))
+            contacts = sample_contacts(models, field, POSE, n=1, seed=0)[0]
+            scene = make_scene(field, POSE, _seat_goal(chair, body.height), contacts)
+            motion = synthesize(models, body, scene, START, START_YAW, seconds=seconds)
+            bake_action(arm, motion.local_rot, motion.pelvis)
+        path = "direct"
+    times = []
+    for _ in range(max(1, repeats) + 1):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    scale = 16.0 / seconds
+    return {"bake_16s_seconds": min(times[1:]) * scale, "bake_16s_cold_seconds": times[0] * scale,
+            "bake_path": path}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m model_export.evaluation.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--model", type=Path, default=DEFAULT_MODEL)
+    ap.add_argument("--chair", default=DEFAULT_CHAIR, help="a held-out catalogue chair id")
+    ap.add_argument("--seconds", type=float, default=16.0, help="clip length (timings are scaled to 16 s)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=2000, help="network steps per nets_fps loop")
+    ap.add_argument("--blender", action="store_true", help="also time the bake inside the bpy module")
+    args = ap.parse_args(argv)
+    if not args.chair.startswith("heldout_"):
+        ap.error("--chair must be a held-out chair (heldout_000 .. heldout_009)")
+    models = load_models(args.model)
+    result: dict[str, float | str] = {}
+    result.update(bench_rollout(models, chair_by_id(args.chair), args.seconds, args.repeats))
+    result.update(bench_nets.bench(models, args.frames))
+    if args.blender:
+        result.update(bench_blender(args.chair, args.seconds, args.repeats, args.model))
+    for name, value in result.items():
+        if isinstance(value, str):
+            print(f"{name}: {value}")
+        elif name.endswith("_fps"):
+            print(f"{name}: {value:.0f}")
+        else:
+            print(f"{name}: {value:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,339 @@
+"""The paper's evaluation (section 5) on held-out chairs, ours against an NSM+Control baseline.
+
+    python -m model_export.evaluation.evaluate --out runs/eval [--sequences 120]
+        [--baseline runs/baseline/couch_models.npz]
+
+Test scenes: held-out chairs with the contacts, bodies and chairs of the capture's held-out
+sequences, random start positions 2-3.5 m away facing roughly towards the chair, 16 s each.
+Every figure is computed by the same code on the synthesis and on the ground-truth capture:
+- distance to contact: per hand with a contact, the closest the palm gets (cm); AP@k the share
+  closer than k cm; raw networks (contact lock off) and with the lock;
+- APD: mean pairwise distance of per-frame J vectors (the PoseNet J block: root-relative joint
+  positions, 6D rotations, velocities) over 1,500 frames drawn from all sequences, for approach
+  (before the sit-down starts) and sit (from then on) frames;
+- sit success: the pelvis within 12 cm (ground) and 6 cm (height) of the seat goal for 1 s;
+- penetration: per-frame deepest capsule penetration into the chair (seat ignored under pelvis and
+  thighs, hands ignored at their contacts), mean cm; foot skating: ground speed of a foot while it is
+  on the floor by height (within 2.5 cm of its standing height), mean cm/s;
+- ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
+  distance from each sample to the closest ground-truth contact pair on the held-out chairs.
+Writes report.md, metrics.json, ap_curve.png into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from couch_addon.core import features as F
+from couch_addon.core import metrics
+from couch_addon.core.labels import FOOT_HEIGHT_MARGIN
+from couch_addon.core.nets import Models, load_models
+from couch_addon.core.postprocess import contact_weights, lock_contacts
+from couch_addon.core.procedural_chairs import _finish, build_chair, chair_by_id, sample_spec, world_to_chair
+from couch_addon.core.rollout import make_scene, rollout, sample_contacts, sit_phase
+from couch_addon.core.sensors import MeshField
+from couch_addon.core.skeleton import Body, forward_kinematics, quat_to_matrix, yaw_of_direction
+from model_export.data.capture_format import events, load_sequence, read_index
+from model_export.data.capture_report import chair_sdfs
+
+SHIPPED = Path(__file__).resolve().parents[2] / "couch_addon" / "weights" / "couch_models.npz"
+BASELINE = Path(__file__).resolve().parents[2] / "runs" / "baseline" / "couch_models.npz"
+SECONDS = 16.0
+THRESHOLDS = (3, 5, 7, 9)
+SIT_XY, SIT_Z, SIT_HOLD = 0.12, 0.06, 30
+APD_FRAMES = 1500
+
+
+def heldout_sequences(capture: Path) -> list[dict[str, Any]]:
+    entries = [e for e in read_index(capture)["sequences"] if str(e["chair_id"]).startswith("heldout")]
+    if not entries:
+        raise SystemExit(f"{capture} has no sequences on held-out chairs (model_export.data.synth makes them)")
+    return [load_sequence(capture / e["file"]) for e in entries]
+
+
+def gt_arrays(seq: dict[str, Any]) -> dict[str, np.ndarray]:
+    local = quat_to_matrix(seq["local_rot"].astype(np.float64))
+    glob, joints = forward_kinematics(local, seq["root_pos"].astype(np.float64), seq["rest_offsets"].astype(np.float64))
+    root, yaw = F.root_frames(joints[:, 0], glob[:, 0])
+    return {"joints": joints, "glob": glob, "root": root, "yaw": yaw}
+
+
+def j_vectors(joints: np.ndarray, glob: np.ndarray, root: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    prev = np.concatenate([joints[:1], joints[:-1]])
+    return F.joint_block(joints, glob[:, :F.NUM_JOINTS], root, yaw, prev)
+
+
+def apd(vectors: list[np.ndarray], rng: np.random.Generator) -> float:
+    allv = np.concatenate([v for v in vectors if len(v)])
+    pick = allv[rng.choice(len(allv), min(APD_FRAMES, len(allv)), replace=False)]
+    return metrics.mean_pairwise_distance(pick)
+
+
+def floor_contacts(joints: np.ndarray, rest_foot_z: float) -> np.ndarray:
+    """(T, 2) feet on the floor by height alone (the same test on synthesis and ground truth)."""
+    return joints[:, [10, 11], 2] < rest_foot_z + FOOT_HEIGHT_MARGIN
+
+
+def motion_figures(joints: np.ndarray, body: Body, chair: Any, pose: np.ndarray, goal: np.ndarray,
+                   contacts: np.ndarray, hand_phase: np.ndarray) -> dict[str, Any]:
+    sdf, sdf_no_seat = chair_sdfs(chair, pose)
+    pen = metrics.penetration_depth(joints, body.height, sdf, sdf_no_seat, contacts, hand_phase > 0)
+    rest_foot = body.rest_joints[10, 2]
+    skate = metrics.foot_skating(joints, floor_contacts(joints, rest_foot), F.FPS)
+    near = (np.linalg.norm(joints[:, 0, :2] - goal[:2], axis=-1) < SIT_XY) & (np.abs(joints[:, 0, 2] - goal[2]) < SIT_Z)
+    run = best = 0
+    for v in near:
+        run = run + 1 if v else 0
+        best = max(best, run)
+    return {"contact": metrics.contact_distances(joints, contacts) * 100, "penetration": pen * 100,
+            "skate": skate * 100, "sit": best >= SIT_HOLD}
+
+
+def scenes(seqs: list[dict[str, Any]], n: int, seed: int) -> list[dict[str, Any]]:
+    """n test scenes from the held-out sequences: their chair, body and contacts (in the chair's
+    frame, the chair at the origin) and a random start."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        seq = seqs[k % len(seqs)]
+        pose = seq["chair_pose"].astype(np.float64)
+        contacts = np.where(seq["contact_mask"][:, None], seq["contact_points"], np.nan).astype(np.float64)
+        contacts = np.where(np.isnan(contacts), np.nan, world_to_chair(np.nan_to_num(contacts), pose))
+        goal = world_to_chair(seq["sit_target"][None].astype(np.float64), pose)[0]
+        ang = rng.uniform(-np.pi, np.pi)
+        dist = rng.uniform(2.0, 3.5)
+        start = np.array([np.sin(ang), -np.cos(ang)]) * dist
+        yaw = float(yaw_of_direction(-start)) + rng.uniform(-1.0, 1.0)
+        out.append({"chair": chair_by_id(str(seq["chair_id"])), "body": Body(seq["rest_offsets"].astype(np.float64),
+                    float(seq["subject_height"])), "contacts": contacts, "goal": goal, "start": start, "yaw": yaw})
+    return out
+
+
+def run_model(models: Models, test: list[dict[str, Any]], fields: dict[str, MeshField], lock: bool,
+              label: str) -> dict[str, Any]:
+    rows, locked, jv = [], [], {"approach": [], "sit": []}
+    frames = int(SECONDS * F.FPS)
+    t0 = time.time()
+    for k, sc in enumerate(test):
+        chair, body = sc["chair"], sc["body"]
+        scene = make_scene(fields[chair.chair_id], np.zeros(4), sc["goal"], sc["contacts"], chair.bounds())
+        out = rollout(models, body, scene, sc["start"], sc["yaw"], frames)
+        j = out["joints"]
+        rows.append(motion_figures(j, body, chair, np.zeros(4), sc["goal"], sc["contacts"], out["hand_phase"]))
+        sit0 = int(out["events"][0])
+        v = j_vectors(j, np.concatenate([out["glob_rot"], out["glob_rot"][:, [20, 21]]], 1), out["root"], out["yaw"])
+        jv["approach"].append(v[:sit0])
+        jv["sit"].append(v[sit0:])
+        if lock:
+            w = contact_weights(j, out["hand_phase"], sc["contacts"], sit_phase(out))
+            _, lj = lock_contacts(out["local_rot"], j[:, 0], body, sc["contacts"], w, out["labels"][:, 3:5] > 0.5)
+            locked.append(metrics.contact_distances(lj, sc["contacts"]) * 100)
+        if (k + 1) % 10 == 0:
+            print(f"  {label}: {k + 1}/{len(test)} sequences, {(k + 1) * frames / (time.time() - t0):.0f} frames/s",
+                  flush=True)
+    return {"rows": rows, "locked": np.array(locked), "jv": jv}
+
+
+def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, seed: int) -> dict[str, float]:
+    rng = np.random.default_rng(seed)
+    spreads = []
+    families = ("straight", "armchair", "sofa", "stool")
+    for k in range(chairs):
+        chair = build_chair(f"unseen_{k:03d}", _finish(sample_spec(families[k % 4], rng, heldout=True)))
+        v, f, _ = chair.mesh()
+        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed + k)
+        both = s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6)
+        if len(both) > 1:
+            spreads.append(metrics.mean_pairwise_distance(both) * 100)
+    # Ground truth: the capture's contact pairs per held-out chair (chair frame).
+    gt: dict[str, list[np.ndarray]] = {}
+    for seq in seqs:
+        if seq["contact_mask"].all():
+            pts = world_to_chair(seq["contact_points"].astype(np.float64), seq["chair_pose"].astype(np.float64))
+            gt.setdefault(str(seq["chair_id"]), []).append(pts.reshape(-1))
+    gt_spreads, mins = [], []
+    for cid, pairs in gt.items():
+        p = np.array(pairs)
+        if len(p) > 1:
+            gt_spreads.append(metrics.mean_pairwise_distance(p) * 100)
+        chair = chair_by_id(cid)
+        v, f, _ = chair.mesh()
+        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed)
+        for sample in s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6):
+            mins.append(np.linalg.norm(p - sample, axis=-1).min() / np.sqrt(2) * 100)  # per-hand RMS
+    return {"contactnet_apd_cm": float(np.mean(spreads)), "gt_contact_apd_cm": float(np.mean(gt_spreads)),
+            "contactnet_min_dist_cm": float(np.mean(mins))}
+
+
+def gt_figures(seqs: list[dict[str, Any]], rng: np.random.Generator) -> dict[str, Any]:
+    rows, jv = [], {"approach": [], "sit": []}
+    for seq in seqs:
+        a = gt_arrays(seq)
+        body = Body(seq["rest_offsets"].astype(np.float64), float(seq["subject_height"]))
+        contacts = np.where(seq["contact_mask"][:, None], seq["contact_points"], np.nan).astype(np.float64)
+        ev = events(seq)
+        end = ev.get("stand_start", len(a["joints"]))
+        rows.append(motion_figures(a["joints"][:end], body, chair_by_id(str(seq["chair_id"])),
+                                   seq["chair_pose"].astype(np.float64), seq["sit_target"].astype(np.float64),
+                                   contacts, seq["hand_phase"][:end]))
+        v = j_vectors(a["joints"], a["glob"], a["root"], a["yaw"])
+        jv["approach"].append(v[:ev["sit_start"]])
+        jv["sit"].append(v[ev["sit_start"]:end])
+    return {"rows": rows, "apd_approach": apd(jv["approach"], rng), "apd_sit": apd(jv["sit"], rng)}
+
+
+def _mean(rows: list[dict[str, Any]], key: str) -> float:
+    return float(np.mean(np.concatenate([np.atleast_1d(r[key]) for r in rows])))
+
+
+def contact_summary(dists: np.ndarray) -> dict[str, float]:
+    d = dists[~np.isnan(dists)]
+    ap = metrics.average_precision(d, THRESHOLDS)
+    return {"distance": float(d.mean()), **{f"ap{k}": ap[k] for k in THRESHOLDS}}
+
+
+def ap_curve_png(curves: dict[str, np.ndarray], out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ks = np.linspace(0, 20, 81)
+    fig, ax = plt.subplots(figsize=(5, 3.6), dpi=120)
+    for name, d in curves.items():
+        d = d[~np.isnan(d)]
+        ax.plot(ks, [100 * np.mean(d < k) for k in ks], label=name)
+    for k in THRESHOLDS:
+        ax.axvline(k, color="0.85", lw=0.8, zorder=0)
+    ax.set_xlabel("threshold (cm)")
+    ax.set_ylabel("contacts reached (%)")
+    ax.set_title("AP against the threshold, held-out chairs")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+
+
+def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: Path | None, seed: int = 0,
+             contactnet_chairs: int = 200) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    seqs = heldout_sequences(capture)
+    test = scenes(seqs, n, seed)
+    fields = {}
+    for sc in test:
+        cid = sc["chair"].chair_id
+        if cid not in fields:
+            v, f, _ = sc["chair"].mesh()
+            fields[cid] = MeshField(v, f)
+    rng = np.random.default_rng(seed)
+    ours = run_model(load_models(model_path), test, fields, lock=True, label="ours")
+    base = None
+    if baseline_path is not None and baseline_path.exists():
+        base = run_model(load_models(baseline_path), test, fields, lock=False, label="baseline")
+    gt = gt_figures(seqs, rng)
+    raw = contact_summary(np.concatenate([r["contact"] for r in ours["rows"]]))
+    lockd = contact_summary(ours["locked"].reshape(-1))
+    m: dict[str, Any] = {
+        "sequences": n, "seconds_per_sequence": SECONDS,
+        "contact_distance_cm": raw["distance"], **{f"ap{k}": raw[f"ap{k}"] for k in THRESHOLDS},
+        "contact_distance_cm_locked": lockd["distance"], "ap5_locked": lockd["ap5"],
+        "baseline_contact_distance_cm": None, "baseline_ap5": None,
+        "apd_approach": apd(ours["jv"]["approach"], rng), "apd_sit": apd(ours["jv"]["sit"], rng),
+        "gt_apd_approach": gt["apd_approach"], "gt_apd_sit": gt["apd_sit"],
+        "sit_success": 100.0 * float(np.mean([r["sit"] for r in ours["rows"]])),
+        "gt_sit_success": 100.0 * float(np.mean([r["sit"] for r in gt["rows"]])),
+        "penetration_cm": _mean(ours["rows"], "penetration"), "gt_penetration_cm": _mean(gt["rows"], "penetration"),
+        "foot_skate_cms": _mean(ours["rows"], "skate"), "gt_foot_skate_cms": _mean(gt["rows"], "skate"),
+        "gt_sequences": len(seqs),
+    }
+    curves = {"ours (raw)": np.concatenate([r["contact"] for r in ours["rows"]]),
+              "ours + contact lock": ours["locked"].reshape(-1)}
+    if base is not None:
+        b = contact_summary(np.concatenate([r["contact"] for r in base["rows"]]))
+        m.update({"baseline_contact_distance_cm": b["distance"], "baseline_ap5": b["ap5"],
+                  **{f"baseline_ap{k}": b[f"ap{k}"] for k in THRESHOLDS if k != 5},
+                  "baseline_sit_success": 100.0 * float(np.mean([r["sit"] for r in base["rows"]])),
+                  "baseline_apd_approach": apd(base["jv"]["approach"], rng),
+                  "baseline_apd_sit": apd(base["jv"]["sit"], rng),
+                  "baseline_penetration_cm": _mean(base["rows"], "penetration"),
+                  "baseline_foot_skate_cms": _mean(base["rows"], "skate")})
+        curves["baseline (NSM+Control)"] = np.concatenate([r["contact"] for r in base["rows"]])
+    m.update(contactnet_figures(load_models(model_path), seqs, contactnet_chairs, seed))
+    m["seconds"] = round(time.time() - t0, 1)
+    (out / "metrics.json").write_text(json.dumps(m, indent=1))
+    ap_curve_png(curves, out / "ap_curve.png")
+    (out / "report.md").write_text(report_md(m))
+    return m
+
+
+def _f(v: Any, unit: str = "") -> str:
+    return "n/a" if v is None else f"{v:.2f}{unit}"
+
+
+def report_md(m: dict[str, Any]) -> str:
+    lower = (None if m["baseline_contact_distance_cm"] is None
+             else 100 * (1 - m["contact_distance_cm"] / m["baseline_contact_distance_cm"]))
+    lines = [
+        "# COUCH evaluation on held-out chairs", "",
+        f"{m['sequences']} test sequences of {m['seconds_per_sequence']:.0f} s (held-out chairs, random starts, "
+        f"contacts from the held-out capture); ground truth: {m['gt_sequences']} held-out capture sequences. "
+        "Written by `python -m model_export.evaluation.evaluate`.", "",
+        "## Contacts (Table 2)", "",
+        "| | distance (cm) | AP@3 | AP@5 | AP@7 | AP@9 |", "|---|---|---|---|---|---|",
+        f"| ours, raw networks | {_f(m['contact_distance_cm'])} | {m['ap3']:.1f} | {m['ap5']:.1f} | {m['ap7']:.1f} "
+        f"| {m['ap9']:.1f} |",
+        f"| ours + contact lock | {_f(m['contact_distance_cm_locked'])} | | {m['ap5_locked']:.1f} | | |",
+    ]
+    if m["baseline_contact_distance_cm"] is not None:
+        lines.append(f"| baseline (NSM+Control) | {_f(m['baseline_contact_distance_cm'])} | {m['baseline_ap3']:.1f} "
+                     f"| {m['baseline_ap5']:.1f} | {m['baseline_ap7']:.1f} | {m['baseline_ap9']:.1f} |")
+        lines += ["", f"Distance {abs(lower):.0f} % {'lower' if lower >= 0 else 'higher'} than the baseline's."]
+    else:
+        lines += ["", "No baseline model file: train it with "
+                  "`python -m model_export.training.train posenet --control baseline`."]
+    lines += [
+        "", "![AP against the threshold](ap_curve.png)", "",
+        "## Diversity (Table 3) and quality", "",
+        "| | ours | ground truth | ratio |", "|---|---|---|---|",
+        f"| APD approach | {m['apd_approach']:.3f} | {m['gt_apd_approach']:.3f} | "
+        f"{100 * m['apd_approach'] / m['gt_apd_approach']:.1f} % |",
+        f"| APD sit | {m['apd_sit']:.3f} | {m['gt_apd_sit']:.3f} | {100 * m['apd_sit'] / m['gt_apd_sit']:.1f} % |",
+        f"| sit success (%) | {m['sit_success']:.1f} | {m['gt_sit_success']:.1f} | |",
+        f"| penetration (cm, mean per frame) | {m['penetration_cm']:.2f} | {m['gt_penetration_cm']:.2f} | |",
+        f"| foot skating (cm/s) | {m['foot_skate_cms']:.2f} | {m['gt_foot_skate_cms']:.2f} | |",
+        "", "## ContactNet", "",
+        f"APD of 10 samples on 200 unseen chairs: {m['contactnet_apd_cm']:.1f} cm (ground-truth contacts on the "
+        f"held-out chairs: {m['gt_contact_apd_cm']:.1f} cm); mean distance from a sample to the closest "
+        f"ground-truth contact pair: {m['contactnet_min_dist_cm']:.1f} cm per hand.", "",
+        "Definitions: see the docstring of `model_export/evaluation/evaluate.py`.", "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.evaluation.evaluate", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--capture", default="data/capture")
+    ap.add_argument("--sequences", type=int, default=120)
+    ap.add_argument("--model", default=str(SHIPPED))
+    ap.add_argument("--baseline", default=str(BASELINE), help="the baseline's model file ('' for none)")
+    ap.add_argument("--contactnet-chairs", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    m = evaluate(Path(args.capture), Path(args.out), args.sequences, Path(args.model),
+                 Path(args.baseline) if args.baseline else None, args.seed, args.contactnet_chairs)
+    for k, v in m.items():
+        print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

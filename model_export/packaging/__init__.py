@@ -1,0 +1,1 @@
+"""Packaging: the Blender extension zip (`build_extension`)."""

@@ -1,0 +1,160 @@
+"""The evaluation end to end on a tiny capture (shipped weights), the baseline's control block,
+and the seated styles' offsets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from couch_addon.core import features as F
+from couch_addon.core.skeleton import JOINT_INDEX, forward_kinematics, quat_to_matrix, rot_z
+from couch_addon.core.styles import load_style_offsets
+from model_export.data.capture_format import read_index
+from model_export.data.synth.__main__ import synthesize
+from model_export.data.synth.sequence import generate
+from model_export.evaluation.evaluate import evaluate
+from model_export.training.dataset import sequence_features
+from model_export.training.styles import main as styles_main
+
+WEIGHTS = Path(__file__).resolve().parents[3] / "couch_addon" / "weights" / "couch_models.npz"
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cap")
+    synthesize(out, 24, seed=3, workers=2, progress=False)     # 4 held-out sequences, all with contacts
+    assert any(str(e["chair_id"]).startswith("heldout") for e in read_index(out)["sequences"])
+    return out
+
+
+def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
+    m = evaluate(capture, tmp_path, 3, WEIGHTS, None, seed=1, contactnet_chairs=3)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("contact_distance_cm", "ap3", "ap5", "ap7", "ap9", "contact_distance_cm_locked",
+                "baseline_contact_distance_cm", "baseline_ap5", "apd_approach", "apd_sit", "gt_apd_approach",
+                "gt_apd_sit", "sit_success", "contactnet_apd_cm", "gt_contact_apd_cm", "contactnet_min_dist_cm",
+                "penetration_cm", "gt_penetration_cm", "foot_skate_cms", "gt_foot_skate_cms", "sequences"):
+        assert key in saved, key
+    assert saved["sequences"] == 3 and saved["baseline_contact_distance_cm"] is None
+    assert m["contact_distance_cm_locked"] < 1.0 <= m["contact_distance_cm"]
+    assert 0 <= m["sit_success"] <= 100 and m["gt_sit_success"] == 100.0
+    assert m["ap3"] <= m["ap5"] <= m["ap7"] <= m["ap9"]
+    assert m["apd_approach"] > 0 and m["gt_apd_sit"] > 0
+    assert m["gt_foot_skate_cms"] < 3.0               # the capture's feet stay put (same test as the synthesis)
+    assert (tmp_path / "ap_curve.png").stat().st_size > 5000
+    report = (tmp_path / "report.md").read_text()
+    assert "AP@5" in report and "No baseline model file" in report
+
+
+def test_baseline_control_block_is_the_same_from_the_dataset_and_at_run_time() -> None:
+    """The baseline trains on C rebuilt from the dataset's C; the rollout builds it from the palms:
+    both must give the same 56 numbers."""
+    seq = next(generate(i, 3) for i in range(40) if generate(i, 3)["contact_mask"].all())
+    arr = sequence_features(seq, stride=1)
+    c = arr["posenet_x"][:, F.POSENET_INPUT.slice("C")].astype(np.float64)
+    from_dataset = F.baseline_control_from_control(c)
+    local = quat_to_matrix(seq["local_rot"].astype(np.float64))
+    glob, joints = forward_kinematics(local, seq["root_pos"].astype(np.float64), seq["rest_offsets"].astype(np.float64))
+    _, yaw = F.root_frames(joints[:, 0], glob[:, 0])
+    frames = np.arange(1, len(joints) - 1)
+    active = np.any(c[:, :42].reshape(len(c), 2, -1) != 0, -1)
+    assert active.any(1).sum() > 20
+    hands = joints[frames][:, [JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"]]]
+    rel_world = hands - seq["contact_points"].astype(np.float64)[None]
+    rel_root = np.einsum("fij,fhi->fhj", rot_z(yaw[frames]), rel_world)     # R^T (palm - contact), as at run time
+    runtime = F.baseline_control(rel_root, active)
+    np.testing.assert_allclose(runtime, from_dataset, atol=1e-4)
+    assert from_dataset[~active.any(1)].max() == 0.0
+
+
+def test_seated_style_offsets_from_a_capture(capture: Path, tmp_path: Path) -> None:
+    out = tmp_path / "styles.npz"
+    assert styles_main(["--capture", str(capture), "--out", str(out)]) == 0
+    offsets = load_style_offsets(out)
+    styles = {e["style"] for e in read_index(capture)["sequences"]}
+    assert set(offsets) == styles
+    for name, r in offsets.items():
+        assert r.shape == (24, 3, 3)
+        np.testing.assert_allclose(r @ np.swapaxes(r, -1, -2), np.tile(np.eye(3), (24, 1, 1)), atol=1e-5)
+        assert np.allclose(np.linalg.det(r), 1.0, atol=1e-5), name
+    assert load_style_offsets(tmp_path / "missing.npz") == {}
+
+
+def test_train_the_baseline_and_roll_it_out(capture: Path, tmp_path: Path) -> None:
+    from couch_addon.core.nets import load_models
+    from couch_addon.core.procedural_chairs import catalogue
+    from couch_addon.core.rollout import is_baseline, make_scene, rollout
+    from couch_addon.core.sensors import MeshField
+    from couch_addon.core.skeleton import make_body
+    from model_export.training.train import main as train_main
+
+    run = tmp_path / "baseline"
+    assert train_main(["posenet", "--capture", str(capture), "--out", str(run), "--tiny", "--control", "baseline",
+                       "--no-progress"]) == 0
+    models = load_models(run / "couch_models.npz")
+    assert is_baseline(models) and models.controlnet is None
+    with pytest.raises(SystemExit):
+        train_main(["all", "--capture", str(capture), "--out", str(run), "--tiny", "--control", "baseline"])
+    chair = catalogue("heldout")[1]
+    v, f, _ = chair.mesh()
+    scene = make_scene(MeshField(v, f), np.zeros(4), np.array([0.0, 0.05, chair.seat_top + 0.15]),
+                       np.array([[0.2, -0.1, chair.seat_top], [np.nan] * 3]))
+    out = rollout(models, make_body(1.7), scene, np.array([0.0, -3.0]), np.pi, 90)
+    assert np.isfinite(out["joints"]).all()
+
+
+def test_fine_tune_posenet_with_noise_on_j(capture: Path, tmp_path: Path) -> None:
+    import torch
+
+    from model_export.training.train import main as train_main
+
+    base, tuned = tmp_path / "base", tmp_path / "tuned"
+    assert train_main(["posenet", "--capture", str(capture), "--out", str(base), "--tiny", "--epochs", "1",
+                       "--no-progress"]) == 0
+    assert train_main(["posenet", "--capture", str(capture), "--out", str(tuned), "--tiny", "--epochs", "1",
+                       "--features", str(base / "features.npz"), "--init", str(base / "posenet.final.pt"),
+                       "--j-noise", "0.5", "--no-progress"]) == 0
+    a = torch.load(base / "posenet.final.pt", weights_only=False)["model"]
+    b = torch.load(tuned / "posenet.final.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)
+    first = json.loads((tuned / "posenet.summary.json").read_text())["first_val_loss"]
+    scratch = json.loads((base / "posenet.summary.json").read_text())["first_val_loss"]
+    assert first < scratch            # it started from the trained weights, not from scratch
+    with pytest.raises(SystemExit):
+        train_main(["all", "--capture", str(capture), "--out", str(tuned), "--init", str(base / "posenet.final.pt")])
+
+
+def test_scheduled_sampling_fine_tune(capture: Path, tmp_path: Path) -> None:
+    import torch
+
+    from couch_addon.core.nets import load_models
+    from model_export.training.posenet import posenet_loss
+    from model_export.training.scheduled import fine_tune, rollout_loss, window_starts
+    from model_export.training.train import main as train_main
+
+    base = tmp_path / "base"
+    assert train_main(["all", "--capture", str(capture), "--out", str(base), "--tiny", "--epochs", "1",
+                       "--no-progress", "--limit", "6"]) == 0
+    arr = sequence_features(generate(4, 2), stride=1)
+    x, y = arr["posenet_x"], arr["posenet_y"]
+    starts = window_starts(np.concatenate([x, x]), np.concatenate([y, y]), 5)     # one take twice
+    n = len(x)
+    assert np.array_equal(starts, np.r_[np.arange(n - 4), n + np.arange(n - 4)])  # no window across the seam
+    # One step of the rollout loss is the teacher-forced loss.
+    from model_export.training.train import make_model
+    model = make_model("posenet", True).eval()
+    xn, yn = torch.from_numpy(x[:20]), torch.from_numpy(y[:20])
+    stats = {k: torch.zeros(x.shape[1] if k.startswith("x") else y.shape[1]) for k in ("x_mean", "y_mean")}
+    stats |= {k: torch.ones(x.shape[1] if k.startswith("x") else y.shape[1]) for k in ("x_std", "y_std")}
+    idx = torch.arange(10)
+    one = rollout_loss(model, xn, yn, idx, 1, stats)
+    assert torch.allclose(one, posenet_loss(model, {"x": xn[:10], "y": yn[:10]}))
+    out = fine_tune(capture, base, tmp_path / "ss", steps=3, epochs=1, sequences=4, tiny=True, log=lambda s: None)
+    models = load_models(out)
+    assert models.posenet is not None and models.controlnet is not None and models.contactnet is not None
+    a = torch.load(base / "posenet.final.pt", weights_only=False)["model"]
+    b = torch.load(tmp_path / "ss" / "posenet.final.pt", weights_only=False)["model"]
+    assert any(not torch.equal(a[k], b[k]) for k in a)
