@@ -24,9 +24,10 @@ import bpy
 import numpy as np
 
 from ..core import contact_density as cd
+from ..core.mesh_field import MeshField
 from ..core.nets import Models
 from ..core.rollout import sample_contacts
-from ..core.sensors import MeshField, posed_sdf
+from ..core.sensors import posed_sdf
 
 ATTRIBUTE = "COUCH_heat"
 UV_LAYER = "COUCH_heat_uv"

@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from ..core.mesh_field import MeshField
 from ..core.nets import Models, load_models
-from ..core.sensors import MeshField
 
 ADDON_PACKAGE = __package__.rsplit(".", 1)[0]          # "couch_addon" or "bl_ext.<repo>.couch_chair_interactions"
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "couch_models.npz"

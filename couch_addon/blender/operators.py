@@ -29,9 +29,9 @@ from mathutils import Matrix, Vector
 
 from ..core.chair import ChairError, ChairEstimate, estimate_chair, override, sit_target
 from ..core.features import FPS
+from ..core.mesh_field import MeshField
 from ..core.nets import ModelFileError, Models
 from ..core.rollout import make_scene, sample_contacts, synthesize
-from ..core.sensors import MeshField
 from ..core.skeleton import make_body, yaw_of_direction
 from . import models_cache
 

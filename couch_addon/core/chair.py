@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .mesh_field import MeshField
 from .procedural_chairs import chair_to_world, world_to_chair
-from .sensors import MeshField
 from .skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, Body, yaw_of_direction
 
 CELL = 0.02                      # m, raster of the seat search

@@ -28,6 +28,7 @@ import numpy as np
 
 from . import features as F
 from . import sensors
+from .mesh_field import MeshField
 from .nets import Models
 from .path import plan_path, walk_track
 from .postprocess import contact_weights, lock_contacts
@@ -69,7 +70,7 @@ LABEL_SMOOTH = 11                             # frames: the capture's soft actio
 class Scene:
     """What the rollout needs about the chair and the task, all in world coordinates."""
 
-    field: sensors.MeshField
+    field: MeshField
     chair_pose: np.ndarray          # (x, y, z, yaw) of the chair's canonical frame
     bounds: np.ndarray              # (2, 3) chair bounding box in its canonical frame
     goal_pos: np.ndarray            # seated pelvis target (3,)
@@ -420,7 +421,7 @@ class Motion:
         return len(self.pelvis)
 
 
-def make_scene(field: sensors.MeshField, chair_pose: np.ndarray, goal_pos: np.ndarray,
+def make_scene(field: MeshField, chair_pose: np.ndarray, goal_pos: np.ndarray,
                contacts: np.ndarray | None = None, bounds: np.ndarray | None = None) -> Scene:
     """A Scene from a chair field built in the chair's canonical frame (origin on the floor under
     the seat, the sitter facing -Y), the chair's world pose (x, y, z, yaw), the seated pelvis goal
@@ -484,7 +485,7 @@ def synthesize(models: Models, body: Body, scene: Scene, start: np.ndarray, star
                   scene.contacts.copy(), out["events"])
 
 
-def sample_contacts(models: Models, field: sensors.MeshField, chair_pose: np.ndarray, n: int = 1, seed: int = 0,
+def sample_contacts(models: Models, field: MeshField, chair_pose: np.ndarray, n: int = 1, seed: int = 0,
                     bounds: np.ndarray | None = None) -> np.ndarray:
     """ContactNet proposals for a chair: (n, 2, 3) world palm targets, a NaN row where the sample
     says that hand has no contact. Seeded: the same seed gives the same samples."""

@@ -12,8 +12,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.procedural_chairs import Chair, ChairSpec, build_chair, chair_to_world, world_to_chair
-from couch_addon.core.sensors import MeshField, posed_sdf
+from couch_addon.core.sensors import posed_sdf
 from couch_addon.core.skeleton import JOINT_INDEX, PELVIS_SEAT_CLEARANCE_FRACTION, yaw_of_direction
 
 J = JOINT_INDEX

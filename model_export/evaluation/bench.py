@@ -37,10 +37,10 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from couch_addon.core.mesh_field import MeshField  # noqa: E402
 from couch_addon.core.nets import Models, load_models  # noqa: E402
 from couch_addon.core.procedural_chairs import Chair, chair_by_id, chair_to_world  # noqa: E402
 from couch_addon.core.rollout import make_scene, sample_contacts, synthesize  # noqa: E402
-from couch_addon.core.sensors import MeshField  # noqa: E402
 from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body  # noqa: E402
 from model_export.evaluation import bench_nets  # noqa: E402
 

@@ -21,7 +21,7 @@ from collections.abc import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from couch_addon.core import sensors  # noqa: E402
+from couch_addon.core import mesh_field, sensors  # noqa: E402
 from couch_addon.core.procedural_chairs import catalogue, chair_to_world  # noqa: E402
 
 
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
     for chair in chairs:
         v, f, _ = chair.mesh()
         t0 = time.perf_counter()
-        fields.append(sensors.MeshField(v, f))
+        fields.append(mesh_field.MeshField(v, f))
         builds.append(time.perf_counter() - t0)
 
     rng = np.random.default_rng(0)
@@ -60,11 +60,11 @@ def main(argv: list[str] | None = None) -> None:
         roots = chair_to_world(np.c_[rng.uniform(-1.5, 1.5, (args.frames, 2)), np.zeros(args.frames)], pose)
         yaws = rng.uniform(-np.pi, np.pi, args.frames)
 
-        def cub(k: int, f: sensors.MeshField = field, b: np.ndarray = box, r: np.ndarray = roots,
+        def cub(k: int, f: mesh_field.MeshField = field, b: np.ndarray = box, r: np.ndarray = roots,
                 y: np.ndarray = yaws) -> np.ndarray:
             return sensors.chair_cuboid_sensor(f, pose, b, r[k], y[k])
 
-        def cyl(k: int, f: sensors.MeshField = field, r: np.ndarray = roots,
+        def cyl(k: int, f: mesh_field.MeshField = field, r: np.ndarray = roots,
                 y: np.ndarray = yaws) -> np.ndarray:
             return sensors.ego_cylinder_sensor(f, pose, r[k], y[k])
 
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f"sensor_build_s: {np.mean(builds):.3f}")
     print(f"sensor_build_max_s: {np.max(builds):.3f}  (over {len(builds)} chairs, grid spacing "
-          f"{sensors.GRID_SPACING} m, pad {sensors.GRID_PAD} m)")
+          f"{mesh_field.GRID_SPACING} m, pad {mesh_field.GRID_PAD} m)")
     print(f"sensors_per_s: {1.0 / np.mean(per_frame):.0f}")
     print(f"cuboid_us: {1e6 * np.mean(cuboid):.1f}")
     print(f"cylinder_us: {1e6 * np.mean(cylinder):.1f}")

@@ -19,9 +19,10 @@ import numpy as np
 
 from couch_addon.core import metrics
 from couch_addon.core.features import contactnet_condition, unit_to_contacts
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.nets import load_models
 from couch_addon.core.procedural_chairs import PART_LABELS, Chair, catalogue
-from couch_addon.core.sensors import MeshField, chair_occupancy
+from couch_addon.core.sensors import chair_occupancy
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "couch_addon" / "weights" / "couch_models.npz"
 TOUCHED_PARTS = ("seat", "armrest_left", "armrest_right")

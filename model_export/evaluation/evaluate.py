@@ -34,11 +34,11 @@ import numpy as np
 from couch_addon.core import features as F
 from couch_addon.core import metrics
 from couch_addon.core.labels import FOOT_HEIGHT_MARGIN
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.nets import Models, load_models
 from couch_addon.core.postprocess import contact_weights, lock_contacts
 from couch_addon.core.procedural_chairs import _finish, build_chair, chair_by_id, sample_spec, world_to_chair
 from couch_addon.core.rollout import make_scene, rollout, sample_contacts, sit_phase
-from couch_addon.core.sensors import MeshField
 from couch_addon.core.skeleton import Body, forward_kinematics, quat_to_matrix, yaw_of_direction
 from model_export.data.capture_format import events, load_sequence, read_index
 from model_export.data.capture_report import chair_sdfs

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.nets import Models, load_models
 from couch_addon.core.procedural_chairs import catalogue, chair_to_world
 from couch_addon.core.rollout import make_scene, sample_contacts, synthesize
-from couch_addon.core.sensors import MeshField
 from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body
 
 SHIPPED = Path(__file__).resolve().parents[2] / "couch_addon" / "weights" / "couch_models.npz"

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from couch_addon.core import features as F
 from couch_addon.core import sensors
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.procedural_chairs import Chair, chair_by_id, world_to_chair
 from couch_addon.core.skeleton import JOINT_INDEX, facing_direction, forward_kinematics, quat_to_matrix
 from model_export.data.capture_format import events, load_sequence, read_index
@@ -36,7 +37,7 @@ CONTROL_STRIDE = 20
 
 
 @lru_cache(maxsize=64)
-def chair_field(chair_id: str, folder: str | None = None) -> tuple[np.ndarray, sensors.MeshField]:
+def chair_field(chair_id: str, folder: str | None = None) -> tuple[np.ndarray, MeshField]:
     """The chair's bounds (2, 3) in its canonical frame and its distance field: a catalogue chair
     by id, otherwise the mesh the capture folder holds in ``chairs/<id>.npz`` (imported takes)."""
     try:
@@ -45,13 +46,13 @@ def chair_field(chair_id: str, folder: str | None = None) -> tuple[np.ndarray, s
         chair = None
     if chair is not None:
         v, f, _ = chair.mesh()
-        return chair.bounds(), sensors.MeshField(v, f)
+        return chair.bounds(), MeshField(v, f)
     path = Path(folder or ".") / "chairs" / f"{chair_id}.npz"
     if not path.exists():
         raise FileNotFoundError(f"chair {chair_id!r} is neither in the catalogue nor at {path}")
     with np.load(path) as mesh:
         v, f = mesh["vertices"].astype(np.float64), mesh["faces"].astype(np.int64)
-    return np.stack([v.min(0), v.max(0)]), sensors.MeshField(v, f)
+    return np.stack([v.min(0), v.max(0)]), MeshField(v, f)
 
 
 def goal_arrays(seq: dict[str, Any], root: np.ndarray, yaw: np.ndarray) -> dict[str, np.ndarray]:

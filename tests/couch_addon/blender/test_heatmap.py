@@ -12,10 +12,11 @@ bpy = pytest.importorskip("bpy")
 
 from couch_addon.blender import heatmap, preview  # noqa: E402
 from couch_addon.core import contact_density as cd  # noqa: E402
+from couch_addon.core.mesh_field import MeshField  # noqa: E402
 from couch_addon.core.nets import load_models  # noqa: E402
 from couch_addon.core.procedural_chairs import catalogue  # noqa: E402
 from couch_addon.core.rollout import sample_contacts  # noqa: E402
-from couch_addon.core.sensors import MeshField, posed_sdf  # noqa: E402
+from couch_addon.core.sensors import posed_sdf  # noqa: E402
 
 WEIGHTS = Path(__file__).resolve().parents[3] / "couch_addon" / "weights" / "couch_models.npz"
 POSE = np.array([0.4, -0.3, 0.0, 0.7])

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from couch_addon.core import contact_density as cd
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.procedural_chairs import catalogue, chair_to_world
-from couch_addon.core.sensors import MeshField, posed_sdf
+from couch_addon.core.sensors import posed_sdf
 
 
 def test_density_high_at_contacts_zero_far_away() -> None:

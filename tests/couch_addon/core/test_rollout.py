@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from couch_addon.core import features as F
+from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.metrics import bone_length_spread, contact_distances
 from couch_addon.core.nets import load_models
 from couch_addon.core.procedural_chairs import catalogue, chair_to_world, world_to_chair
 from couch_addon.core.rollout import make_scene, plan_track, rollout, sample_contacts, synthesize
-from couch_addon.core.sensors import MeshField
 from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body, yaw_of_direction
 from model_export.evaluation.stress import stress
 

@@ -84,10 +84,10 @@ def test_seated_style_offsets_from_a_capture(capture: Path, tmp_path: Path) -> N
 
 
 def test_train_the_baseline_and_roll_it_out(capture: Path, tmp_path: Path) -> None:
+    from couch_addon.core.mesh_field import MeshField
     from couch_addon.core.nets import load_models
     from couch_addon.core.procedural_chairs import catalogue
     from couch_addon.core.rollout import is_baseline, make_scene, rollout
-    from couch_addon.core.sensors import MeshField
     from couch_addon.core.skeleton import make_body
     from model_export.training.train import main as train_main
 

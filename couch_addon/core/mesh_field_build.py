@@ -1,0 +1,266 @@
+"""How a `MeshField` is built: exact geometry on a triangle mesh, and the two passes over the grid.
+
+Mesh preparation (vertex welding, edge-connected components, each shell's orientation, vertex
+clustering of dense user meshes), the exact kernels (point-triangle distance, solid angles for the
+generalised winding number), and the grid passes: exact node distances by octree culling
+(`grid_distances`) and inside flags by signed ray crossings along one axis (`ray_inside`), which
+`MeshField` votes over x, y and z. numpy only, like the rest of core/.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_BATCH_NODES = 32768   # grid nodes per batch of the grid build (bounds its memory)
+
+
+# ---------------------------------------------------------------- mesh preparation
+
+def merge_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weld coincident vertices (meshes from Blender split them at seams) and drop degenerate faces."""
+    ext = float(np.ptp(vertices, axis=0).max()) if len(vertices) else 1.0
+    tol = 1e-7 * max(ext, 1e-9)
+    keys = np.round((vertices - vertices.min(0)) / tol).astype(np.int64)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    verts = vertices[first]
+    faces = inverse.reshape(-1)[faces]
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    return verts, faces[area2 > 1e-12 * ext * ext]
+
+
+def components(faces: np.ndarray, n_verts: int) -> np.ndarray:
+    """Connected component (0..C-1) of every face; faces are connected when they share an edge.
+
+    Edge (not vertex) adjacency keeps closed shells that merely touch at a corner apart (our box
+    chairs' legs touch the seat's corners). Vectorised union-find over the face graph.
+    """
+    nf = len(faces)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    key = e[:, 0] * np.int64(n_verts) + e[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, fid = key[order], np.tile(np.arange(nf), 3)[order]
+    same = key[1:] == key[:-1]
+    u, v = fid[:-1][same], fid[1:][same]
+    parent = np.arange(nf)
+    while True:
+        pu, pv = parent[u], parent[v]
+        if np.array_equal(pu, pv):
+            break
+        np.minimum.at(parent, np.maximum(pu, pv), np.minimum(pu, pv))  # hook roots onto smaller roots
+        while True:  # pointer jumping until every face points at its root
+            grand = parent[parent]
+            if np.array_equal(grand, parent):
+                break
+            parent = grand
+    return np.unique(parent, return_inverse=True)[1].reshape(-1)
+
+
+def shell_orientation(a: np.ndarray, b: np.ndarray, c: np.ndarray, comp: np.ndarray,
+                      comp_starts: np.ndarray) -> np.ndarray:
+    """Orientation of every component (+1 outward, -1 inside out) from its signed volume.
+
+    Faces (vertex arrays a, b, c) are sorted by component `comp`, which starts at `comp_starts`.
+    The volume is taken about the component's own area-weighted centre so an open shell still
+    gets a sensible sign.
+    """
+    cross = np.cross(b - a, c - a)
+    area = np.linalg.norm(cross, axis=1)
+    centre = np.add.reduceat((a + b + c) / 3 * area[:, None], comp_starts) / np.maximum(
+        np.add.reduceat(area, comp_starts), 1e-30)[:, None]
+    o = centre[comp]
+    vol = np.add.reduceat(np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)), comp_starts)
+    return np.where(vol < 0, -1.0, 1.0)
+
+
+def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering: vertices in one `cell`-sized voxel merge into their mean, collapsed and
+    repeated triangles are dropped. Moves the surface by at most about a cell; thin parts thinner
+    than a cell may collapse (fine for the sensors, whose cells are 5-30 cm)."""
+    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    keys = np.floor((v - v.min(0)) / cell).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    merged = np.zeros((len(counts), 3))
+    np.add.at(merged, inv, v)
+    merged /= counts[:, None]
+    nf = inv[f]
+    nf = nf[(nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])]
+    _, first = np.unique(np.sort(nf, axis=1), axis=0, return_index=True)
+    return merged, nf[np.sort(first)]
+
+
+# ---------------------------------------------------------------- exact kernels
+
+def point_triangle_dist2(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Squared distance from points p (P, 3) to triangles tri (P, 12) row by row (Ericson's regions).
+
+    tri rows are (a, ab, ac, |ab|^2, |ac|^2, ab.ac); the closest point is a + v ab + w ac.
+    """
+    a, ab, ac = tri[:, 0:3], tri[:, 3:6], tri[:, 6:9]
+    ab2, ac2, abac = tri[:, 9], tri[:, 10], tri[:, 11]
+    ap = p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    d3, d4 = d1 - ab2, d2 - abac     # ab.bp, ac.bp
+    d5, d6 = d1 - abac, d2 - ac2     # ab.cp, ac.cp
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = va + vb + vc
+        v = np.where(den != 0, vb / den, 0.0)
+        w = np.where(den != 0, vc / den, 0.0)
+        # Regions from lowest to highest priority; each overwrites the ones before it.
+        e1, e2 = d4 - d3, d5 - d6
+        m = (va <= 0) & (e1 >= 0) & (e2 >= 0)                       # edge bc
+        t = np.where(m, e1 / np.where(e1 + e2 != 0, e1 + e2, 1.0), 0.0)
+        v, w = np.where(m, 1 - t, v), np.where(m, t, w)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)                       # edge ac
+        t = d2 / np.where(d2 - d6 != 0, d2 - d6, 1.0)
+        v, w = np.where(m, 0.0, v), np.where(m, t, w)
+        m = (d6 >= 0) & (d5 <= d6)                                  # vertex c
+        v, w = np.where(m, 0.0, v), np.where(m, 1.0, w)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)                       # edge ab
+        t = d1 / np.where(d1 - d3 != 0, d1 - d3, 1.0)
+        v, w = np.where(m, t, v), np.where(m, 0.0, w)
+        m = (d3 >= 0) & (d4 <= d3)                                  # vertex b
+        v, w = np.where(m, 1.0, v), np.where(m, 0.0, w)
+        m = (d1 <= 0) & (d2 <= 0)                                   # vertex a
+        v, w = np.where(m, 0.0, v), np.where(m, 0.0, w)
+    q = ap - v[:, None] * ab - w[:, None] * ac
+    return np.einsum("ij,ij->i", q, q)
+
+
+def pair_distances(points: np.ndarray, tri: np.ndarray, pp: np.ndarray, pt: np.ndarray,
+                    chunk: int = 32768) -> np.ndarray:
+    """Distances from points[pp[i]] to triangle tri[pt[i]] for every pair i, in cache-sized chunks.
+
+    Chunking makes this ~7x faster than one pass over millions of pairs (numpy temporaries stay in
+    cache).
+    """
+    out = np.empty(len(pp))
+    for s in range(0, len(pp), chunk):
+        out[s:s + chunk] = point_triangle_dist2(points[pp[s:s + chunk]], tri[pt[s:s + chunk]])
+    return np.sqrt(out, out=out)
+
+
+def solid_angles(p: np.ndarray, va: np.ndarray, vb: np.ndarray, vc: np.ndarray) -> np.ndarray:
+    """(P, F) signed solid angles of triangles (vertex arrays (F, 3)) seen from points (P, 3).
+
+    Van Oosterom-Strackee: tan(omega / 2) = a.(b x c) / (|a||b||c| + (a.b)|c| + (a.c)|b| + (b.c)|a|).
+    Written per coordinate on (P, F) arrays, which numpy runs much faster than (P, F, 3) einsums.
+    """
+    ax, ay, az = (va[None, :, i] - p[:, i, None] for i in range(3))
+    bx, by, bz = (vb[None, :, i] - p[:, i, None] for i in range(3))
+    cx, cy, cz = (vc[None, :, i] - p[:, i, None] for i in range(3))
+    la = np.sqrt(ax * ax + ay * ay + az * az)
+    lb = np.sqrt(bx * bx + by * by + bz * bz)
+    lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+    num = ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
+    den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc + (ax * cx + ay * cy + az * cz) * lb
+           + (bx * cx + by * cy + bz * cz) * la)
+    return 2.0 * np.arctan2(num, den)
+
+
+# ---------------------------------------------------------------- the grid passes
+
+def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
+    """Exact unsigned distance at every grid node, by octree culling of (block, triangle) pairs.
+
+    A block of 2^l nodes (centre c, radius r) keeps triangle t only if d_t(c) <= d_min(c) + 2 r:
+    no other triangle can be nearest to a node inside it. Blocks halve down to single nodes.
+    Top-level blocks are processed in batches of about _BATCH_NODES nodes so memory stays
+    bounded for dense meshes (whose far nodes keep many near-equidistant triangles).
+    """
+    nf = len(tri)
+    top = 3   # top level: few enough blocks x triangles to test them all
+    while top < 10 and np.prod(-(-n // 2 ** top)) * nf > 1_500_000:
+        top += 1
+    tops = np.stack(np.meshgrid(*[np.arange(-(-k // 2 ** top)) for k in n], indexing="ij"),
+                    -1).reshape(-1, 3)
+    octants = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    out = np.empty(tuple(n))
+    per_batch = max(1, _BATCH_NODES // 8 ** top)
+    for start in range(0, len(tops), per_batch):
+        coords = tops[start:start + per_batch]
+        pb = np.repeat(np.arange(len(coords)), nf)
+        pt = np.tile(np.arange(nf), len(coords))
+        level = top
+        while True:
+            size = 2 ** level
+            centres = lo + h * (coords * size + (size - 1) / 2.0)
+            r = h * (size - 1) / 2.0 * math.sqrt(3.0)
+            d = pair_distances(centres, tri, pb, pt)
+            dmin = np.minimum.reduceat(d, np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]]))
+            if level == 0:
+                break
+            keep = d <= dmin[pb] + 2 * r + 1e-9
+            pb, pt = pb[keep], pt[keep]
+            counts = np.bincount(pb, minlength=len(coords))
+            first = np.cumsum(counts) - counts
+            child = (coords[:, None, :] * 2 + octants[None]).reshape(-1, 3)
+            parent = np.repeat(np.arange(len(coords)), 8)
+            valid = np.all(child * 2 ** (level - 1) < n, axis=1)
+            child, parent = child[valid], parent[valid]
+            cnt = counts[parent]
+            pb = np.repeat(np.arange(len(child)), cnt)
+            pt = pt[np.arange(cnt.sum()) + np.repeat(first[parent] - (np.cumsum(cnt) - cnt), cnt)]
+            coords = child
+            level -= 1
+        out[coords[:, 0], coords[:, 1], coords[:, 2]] = dmin
+    return out
+
+
+def ray_inside(va: np.ndarray, vb: np.ndarray, vc: np.ndarray, orientation: np.ndarray,
+               face_comp: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, axis: int) -> np.ndarray:
+    """(nx, ny, nz) inside flags from rays along `axis` through every grid column.
+
+    Signed crossings: entering a shell (outward normal against the ray) counts +1, leaving -1,
+    with each component's orientation made outward first (`orientation`, per component, from
+    `shell_orientation`; `face_comp`: every face's component); a node is
+    inside where the running sum is > 0, i.e. inside any shell (the nonzero rule), so
+    overlapping shells, even inside one component, need no special care. Rays are offset by
+    a tiny irrational fraction of the spacing so they never pass exactly through edges.
+    """
+    u, w = [k for k in range(3) if k != axis]
+    jit = h * 1e-4 * np.array([math.sqrt(2.0), math.sqrt(3.0)])
+    a, b, c = va, vb, vc
+    # 2D edge vectors in the (u, w) plane; twice the signed projected area.
+    area = (b[:, u] - a[:, u]) * (c[:, w] - a[:, w]) - (b[:, w] - a[:, w]) * (c[:, u] - a[:, u])
+    tri = np.flatnonzero(np.abs(area) > 1e-15)
+    pts = np.stack([a[tri], b[tri], c[tri]], 1)                      # (T, 3, 3)
+    i0 = np.ceil((pts[:, :, u].min(1) - lo[u] - jit[0]) / h).astype(np.int64).clip(0, n[u])
+    i1 = np.floor((pts[:, :, u].max(1) - lo[u] - jit[0]) / h).astype(np.int64).clip(-1, n[u] - 1)
+    j0 = np.ceil((pts[:, :, w].min(1) - lo[w] - jit[1]) / h).astype(np.int64).clip(0, n[w])
+    j1 = np.floor((pts[:, :, w].max(1) - lo[w] - jit[1]) / h).astype(np.int64).clip(-1, n[w] - 1)
+    nu, nw = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    cnt = nu * nw
+    diff = np.zeros((n[u], n[w], n[axis] + 1))
+    if cnt.sum() > 0:
+        ti = np.repeat(np.arange(len(tri)), cnt)
+        k = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        iu = i0[ti] + k // nw[ti]
+        iw = j0[ti] + k % nw[ti]
+        pu, pw = lo[u] + iu * h + jit[0], lo[w] + iw * h + jit[1]
+        A, B, C = pts[ti, 0], pts[ti, 1], pts[ti, 2]
+        ar = area[tri][ti]
+        # Barycentric coordinates of the ray in the projected triangle.
+        l1 = ((pu - A[:, u]) * (C[:, w] - A[:, w]) - (pw - A[:, w]) * (C[:, u] - A[:, u])) / ar
+        l2 = ((B[:, u] - A[:, u]) * (pw - A[:, w]) - (B[:, w] - A[:, w]) * (pu - A[:, u])) / ar
+        hit = (l1 >= 0) & (l2 >= 0) & (l1 + l2 <= 1)
+        ti, iu, iw, l1, l2 = ti[hit], iu[hit], iw[hit], l1[hit], l2[hit]
+        A, B, C = A[hit], B[hit], C[hit]
+        x = A[:, axis] + l1 * (B[:, axis] - A[:, axis]) + l2 * (C[:, axis] - A[:, axis])
+        # The normal's axis component has the sign of the projected area, with (u, w, axis)
+        # right-handed; against the ray (negative) means entering.
+        handed = 1.0 if (axis, u, w) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
+        step = -np.sign(area[tri][ti]) * handed * orientation[face_comp[tri[ti]]]
+        kk = np.clip(np.floor((x - lo[axis]) / h).astype(np.int64) + 1, 0, n[axis])
+        np.add.at(diff, (iu, iw, kk), step)
+    winding = np.cumsum(diff, axis=2)[:, :, :n[axis]]
+    # Back to (x, y, z) index order.
+    return np.moveaxis(winding > 0.5, (0, 1, 2), (u, w, axis))
