@@ -2,21 +2,11 @@
 the chair, both through `couch_addon.core.nets`, features through `couch_addon.core.features`.
 
 The root follows a planned track and the networks do the body. `plan_track` lays out where the
-root goes with the same planner the capture uses (`core/path.py`): around the chair's footprint to
-a point in front of it, turn, back up to 0.38 m in front of the seat goal (the capture's median),
-then back onto the seat over the capture's median sit-down curve, optionally stand up and walk
-away; with action labels (idle, walk, sit) and the goal over time as the dataset defines them.
-Each step builds X_i exactly as the dataset does (same block functions, a 61-frame window whose
-keys hold the track), with PoseNet's own J_i fed back, and a phase clock during the sit-down.
-
-Why a track and a clock (measured on held-out chairs, issue 4): PoseNet left to steer itself
-(root from its own root delta, future keys from its own prediction) walked up and turned well but
-sat 0.3-0.55 m short of the goal on the seat's front edge, sometimes walked into the chair, and
-in about half the runs stalled half-way down (phase ~0.5) or stood up again, because it was
-trained teacher-forced and its own sit phase drifts. On the track, with the phase never slower
-than the capture's median sit-down (0 -> 1 in 1.4 s) and held at 1 while seated, it sits on the
-goal. J is PoseNet's own J_i, not FK of its rotations: FK puts the ankles 1-2 cm off, 1-5 sigma in
-the J velocities, and the rollout diverged within 10 frames. FK is only for the output pose.
+root goes with the capture's own planner (`core/path.py`): around the chair to its front, turn,
+back onto the seat over the capture's median sit-down curve, optionally stand up and walk away.
+Each step builds X_i exactly as the dataset does, with PoseNet's own J_i fed back and a phase
+clock during the sit-down. Why a track and a clock rather than letting PoseNet steer:
+docs/ARCHITECTURE.md.
 """
 
 from __future__ import annotations
