@@ -28,9 +28,9 @@ from bpy.props import BoolProperty
 from mathutils import Matrix, Vector
 
 from ..core.chair import ChairError, ChairEstimate, estimate_chair, override, sit_target
+from ..core.mesh_field import MeshField
 from ..core.nets import ModelFileError, Models
 from ..core.rollout import make_scene, sample_contacts, synthesize
-from ..core.sensors import MeshField
 from ..core.skeleton import make_body, yaw_of_direction
 from . import models_cache
 

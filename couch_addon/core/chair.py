@@ -18,7 +18,7 @@ nothing about its orientation or origin can be assumed. `estimate_chair` finds:
 The canonical frame (see procedural_chairs.py): origin on the floor under the seat centre, the
 sitter faces -Y, Z up, so the world front is rot_z(yaw) @ (0, -1, 0) for the pose (x, y, z, yaw).
 
-`sit_target` reimplements the capture's seated-pelvis rule (model_export/synth/sequence.py,
+`sit_target` reimplements the capture's seated-pelvis rule (model_export/data/synth/sequence.py,
 `sit_geometry`) on a MeshField: the pelvis joint PELVIS_SEAT_CLEARANCE_FRACTION * height above the
 seat top, as deep as the backrest allows (0.085 * height clear of it) and no deeper than the thigh
 allows.
@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .mesh_field import MeshField
 from .procedural_chairs import chair_to_world, world_to_chair
-from .sensors import MeshField
 from .skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, Body, yaw_of_direction
 
 CELL = 0.02                      # m, raster of the seat search

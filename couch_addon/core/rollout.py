@@ -2,21 +2,11 @@
 the chair, both through `couch_addon.core.nets`, features through `couch_addon.core.features`.
 
 The root follows a planned track and the networks do the body. `plan_track` lays out where the
-root goes with the same planner the capture uses (`core/path.py`): around the chair's footprint to
-a point in front of it, turn, back up to 0.38 m in front of the seat goal (the capture's median),
-then back onto the seat over the capture's median sit-down curve, optionally stand up and walk
-away; with action labels (idle, walk, sit) and the goal over time as the dataset defines them.
-Each step builds X_i exactly as the dataset does (same block functions, a 61-frame window whose
-keys hold the track), with PoseNet's own J_i fed back, and a phase clock during the sit-down.
-
-Why a track and a clock (measured on held-out chairs, issue 4): PoseNet left to steer itself
-(root from its own root delta, future keys from its own prediction) walked up and turned well but
-sat 0.3-0.55 m short of the goal on the seat's front edge, sometimes walked into the chair, and
-in about half the runs stalled half-way down (phase ~0.5) or stood up again, because it was
-trained teacher-forced and its own sit phase drifts. On the track, with the phase never slower
-than the capture's median sit-down (0 -> 1 in 1.4 s) and held at 1 while seated, it sits on the
-goal. J is PoseNet's own J_i, not FK of its rotations: FK puts the ankles 1-2 cm off, 1-5 sigma in
-the J velocities, and the rollout diverged within 10 frames. FK is only for the output pose.
+root goes with the capture's own planner (`core/path.py`): around the chair to its front, turn,
+back onto the seat over the capture's median sit-down curve, optionally stand up and walk away.
+Each step builds X_i exactly as the dataset does, with PoseNet's own J_i fed back and a phase
+clock during the sit-down. Why a track and a clock rather than letting PoseNet steer:
+docs/ARCHITECTURE.md.
 """
 
 from __future__ import annotations
@@ -28,6 +18,7 @@ import numpy as np
 
 from . import features as F
 from . import sensors
+from .mesh_field import MeshField
 from .nets import Models
 from .path import plan_path, walk_track
 from .postprocess import contact_weights, lock_contacts
@@ -52,7 +43,7 @@ PIVOT_FRAME = 30
 SIT = np.array([0.0, 0.0, 1.0])
 
 # The track's timing and shape, from the capture (medians over 200 sequences, /tmp-free: rerun
-# `model_export.evaluate` to see them again): the root is 0.38 m in front of the seated pelvis when
+# `model_export.evaluation.evaluate` to see them again): the root is 0.38 m in front of the seated pelvis when
 # the sit-down starts, moves back onto it between 0.2 and 1.33 s, the phase goes 0 -> 1 in 1.4 s.
 SIT_BACKUP = 0.38
 SIT_ROOT_START, SIT_ROOT_END = 6, 40          # frames after sit start
@@ -69,7 +60,7 @@ LABEL_SMOOTH = 11                             # frames: the capture's soft actio
 class Scene:
     """What the rollout needs about the chair and the task, all in world coordinates."""
 
-    field: sensors.MeshField
+    field: MeshField
     chair_pose: np.ndarray          # (x, y, z, yaw) of the chair's canonical frame
     bounds: np.ndarray              # (2, 3) chair bounding box in its canonical frame
     goal_pos: np.ndarray            # seated pelvis target (3,)
@@ -444,7 +435,7 @@ class Motion:
         return len(self.pelvis)
 
 
-def make_scene(field: sensors.MeshField, chair_pose: np.ndarray, goal_pos: np.ndarray,
+def make_scene(field: MeshField, chair_pose: np.ndarray, goal_pos: np.ndarray,
                contacts: np.ndarray | None = None, bounds: np.ndarray | None = None) -> Scene:
     """A Scene from a chair field built in the chair's canonical frame (origin on the floor under
     the seat, the sitter facing -Y), the chair's world pose (x, y, z, yaw), the seated pelvis goal
@@ -468,8 +459,9 @@ def style_offsets(style: str) -> np.ndarray | None:
         _STYLE_CACHE["offsets"] = load_style_offsets()
     offsets = _STYLE_CACHE["offsets"]
     if style not in offsets:
-        raise ValueError(f"seated style {style!r} needs weights/seated_styles.npz (python -m model_export.styles), "
-                         "which is missing; use the 'network' style or reinstall the add-on")
+        raise ValueError(f"seated style {style!r} needs weights/seated_styles.npz "
+                         "(python -m model_export.training.styles), which is missing; "
+                         "use the 'network' style or reinstall the add-on")
     return offsets[style]
 
 
@@ -507,7 +499,7 @@ def synthesize(models: Models, body: Body, scene: Scene, start: np.ndarray, star
                   scene.contacts.copy(), out["events"])
 
 
-def sample_contacts(models: Models, field: sensors.MeshField, chair_pose: np.ndarray, n: int = 1, seed: int = 0,
+def sample_contacts(models: Models, field: MeshField, chair_pose: np.ndarray, n: int = 1, seed: int = 0,
                     bounds: np.ndarray | None = None, seat: np.ndarray | None = None) -> np.ndarray:
     """ContactNet proposals for the seat at `seat` (the world sit target; default: the chair
     frame's origin, the seat centre of a one-seat chair): (n, 2, 3) world palm targets, a NaN row where the
