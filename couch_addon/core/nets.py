@@ -65,9 +65,25 @@ def _linears(w: dict[str, np.ndarray], prefix: str, sizes: list[int]) -> list[tu
     return layers
 
 
-def _mlp(h: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]], final_elu: bool) -> np.ndarray:
+# Up to this many rows, `_matmul` runs one BLAS gemv per row (numpy's stacked matmul) instead of one
+# gemm: OpenBLAS's gemm copies (packs) the whole weight matrix on every call, which at 2-16 rows costs
+# several times the arithmetic (measured here: 614 x 2048 weights, 8 rows: gemm 1.46 ms, 8 gemv 0.86
+# ms, 1 row 0.10 ms). Row by row, every row's result is also bit-identical to a batch-1 call, so a
+# batched rollout gives exactly the motion of single rollouts.
+ROWS_BY_GEMV = 32
+
+
+def _matmul(h: np.ndarray, wt: np.ndarray, by_row: bool = True) -> np.ndarray:
+    """h (B, in) @ wt (in, out): one gemv per row for 2 <= B <= ROWS_BY_GEMV (see above)."""
+    if by_row and 1 < len(h) <= ROWS_BY_GEMV:
+        return np.matmul(np.ascontiguousarray(h)[:, None, :], wt)[:, 0]
+    return h @ wt
+
+
+def _mlp(h: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]], final_elu: bool,
+         by_row: bool = True) -> np.ndarray:
     for k, (wt, b) in enumerate(layers):
-        h = h @ wt
+        h = _matmul(h, wt, by_row)
         h += b
         if final_elu or k < len(layers) - 1:
             h = _elu(h)
@@ -125,9 +141,9 @@ class PoseNetRuntime:
                             _mlp(xn[:, self.e_slice], self.e_encoder, final_elu=True)], axis=1)
         b = len(h)
         for k, (wt, bias, n_out) in enumerate(self.experts):
-            y = (h @ wt).reshape(b, self.num_experts, n_out)
+            y = _matmul(h, wt).reshape(b, self.num_experts, n_out)
             h = (alpha[:, None, :] @ y)[:, 0] if b > 1 else alpha @ y[0]
-            h += alpha @ bias
+            h += _matmul(alpha, bias)
             if k < len(self.experts) - 1:
                 h = _elu(h)
         y = h * n.y_std + n.y_mean
@@ -175,14 +191,14 @@ class ControlNetRuntime:
         inp = (x - n.x_mean) * n.x_inv_std
         hd = self.hidden
         for layer, (wt, b) in enumerate(self.cells):
-            g = np.concatenate([inp, state.h[layer]], axis=1) @ wt
+            g = _matmul(np.concatenate([inp, state.h[layer]], axis=1), wt)
             g += b
             i, f, o = _sigmoid(g[:, :hd]), _sigmoid(g[:, hd:2 * hd]), _sigmoid(g[:, 3 * hd:])
             c = f * state.c[layer] + i * np.tanh(g[:, 2 * hd:3 * hd])
             inp = o * np.tanh(c)
             hs.append(inp)
             cs.append(c)
-        y = inp @ self.head[0]
+        y = _matmul(inp, self.head[0])
         y += self.head[1]
         y = y * n.y_std + n.y_mean
         return (y[0] if single else y), ControlState(np.stack(hs), np.stack(cs))
@@ -204,7 +220,7 @@ class ContactNetRuntime:
         cond, _ = _as_batch(condition_raw, self.condition_size, "ContactNet")
         n = self.norm
         cond = np.broadcast_to((cond - n.x_mean) * n.x_inv_std, (len(z), self.condition_size))
-        out = _mlp(np.concatenate([cond, z], axis=1), self.decoder, final_elu=False)
+        out = _mlp(np.concatenate([cond, z], axis=1), self.decoder, final_elu=False, by_row=False)
         return out[:, :6] * n.y_std + n.y_mean, _sigmoid(out[:, 6:8])
 
     def sample(self, condition_raw: Any, n: int, rng: np.random.Generator | None = None

@@ -487,6 +487,13 @@ def synthesize(models: Models, body: Body, scene: Scene, start: np.ndarray, star
     if frames < 1:
         raise ValueError("seconds must be positive")
     out = rollout(models, body, scene, np.asarray(start, float)[:2], float(start_yaw), frames, stand_up, progress)
+    return finish_motion(out, body, scene, frames, contact_lock, style)
+
+
+def finish_motion(out: dict[str, np.ndarray], body: Body, scene: Scene, frames: int, contact_lock: bool,
+                  style: str) -> Motion:
+    """A rollout's output as a Motion: the seated style layered on, then the contact lock (the same
+    for one clip or each of a batch of variants)."""
     local, joints = out["local_rot"], out["joints"]
     offsets = style_offsets(style)
     if offsets is not None:

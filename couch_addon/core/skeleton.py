@@ -168,12 +168,37 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.
     return glob_r, glob_p
 
 
+def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray,
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """`forward_kinematics` with one numpy call per depth of the tree (9) instead of one per joint
+    (23): the same products, for the rollout's per-frame FK where the call overhead dominates.
+    local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3)."""
+    b, n = local_rot.shape[:2]
+    glob_r = np.empty_like(local_rot)
+    glob_p = np.empty((b, n, 3), dtype=local_rot.dtype)
+    glob_r[:, 0] = local_rot[:, 0]
+    glob_p[:, 0] = root_pos
+    for joints, parents in _LEVELS[n]:
+        pr = glob_r[:, parents]
+        glob_r[:, joints] = pr @ local_rot[:, joints]
+        glob_p[:, joints] = glob_p[:, parents] + (pr @ offsets[:, joints, :, None])[..., 0]
+    return glob_r, glob_p
+
+
+def _levels(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    depth = [0] * n
+    for j in range(1, n):
+        depth[j] = depth[PARENTS[j]] + 1
+    return [(np.array(js), np.array([PARENTS[j] for j in js]))
+            for d in range(1, max(depth) + 1) if (js := [j for j in range(n) if depth[j] == d])]
+
+
 def global_to_local(glob_rot: np.ndarray) -> np.ndarray:
-    """Inverse of the rotation part of FK: local = parent_global^T @ global."""
+    """Inverse of the rotation part of FK: local = parent_global^T @ global (all joints in one call)."""
     local = np.empty_like(glob_rot)
+    n = glob_rot.shape[-3]
     local[..., 0, :, :] = glob_rot[..., 0, :, :]
-    for j in range(1, glob_rot.shape[-3]):
-        local[..., j, :, :] = np.swapaxes(glob_rot[..., PARENTS[j], :, :], -1, -2) @ glob_rot[..., j, :, :]
+    local[..., 1:, :, :] = np.swapaxes(glob_rot[..., PARENTS[1:n], :, :], -1, -2) @ glob_rot[..., 1:, :, :]
     return local
 
 
@@ -332,3 +357,6 @@ def slerp_matrices(r0: np.ndarray, r1: np.ndarray, t: np.ndarray) -> np.ndarray:
     w0 = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, sin_t))
     w1 = np.where(small, t, np.sin(t * theta) / np.where(small, 1, sin_t))
     return quat_to_matrix(w0 * q0 + w1 * q1)
+
+
+_LEVELS = {n: _levels(n) for n in (22, 24)}   # the joints of each depth and their parents

@@ -1,0 +1,313 @@
+"""N scenes advanced together: the rollout of `core/rollout.py`, batched over scenes.
+
+Why: an animator wants several takes to choose from, and one PoseNet call on 8 rows costs far less
+than 8 calls (`nets._matmul`), while the per-frame Python and numpy overhead (features, sensors,
+FK, grounding) is paid once per frame instead of once per scene. Every step is the single
+rollout's, row by row: features from the same block formulas, the networks row-exact (one gemv
+per row), FK per level of the tree. So each scene's motion equals what `rollout.rollout` gives
+for it alone (the tests check it to 1e-6; it is bit-identical here), and `rollout.rollout` itself
+runs through this code with N = 1.
+
+Scenes may differ in everything a Scene holds (contacts, goal, even the chair) and in body,
+start, start yaw, length and stand-up; scenes on the same chair share one sensor call per frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import TypeVar
+
+import numpy as np
+
+from . import features as F
+from . import sensors
+from .nets import Models
+from .rollout import (
+    PIVOT_FRAME,
+    SEATED_STYLES,
+    Motion,
+    Scene,
+    Track,
+    clip_to_data,
+    is_baseline,
+    phase_clock,
+    plan_track,
+    standing_state,
+)
+from .skeleton import (
+    JOINT_INDEX,
+    NUM_NET_JOINTS,
+    PARENTS,
+    Body,
+    facing_direction,
+    forward_kinematics_levels,
+    global_to_local,
+    rot_z,
+    sixd_to_matrix,
+)
+
+_T = TypeVar("_T")
+_HANDS = [JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"]]
+_FEET = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
+_KEYS = len(F.CONTROL_OFFSETS)
+_FADE = np.linspace(1.0, 0.0, _KEYS)[:, None]
+_LINE = np.linspace(1.0, 0.0, _KEYS)[None, :, None, None]
+_OUT = F.POSENET_OUTPUT
+_J, _PHI, _LABELS = _OUT.slice("J"), _OUT.slice("Phi"), _OUT.slice("contacts")
+
+
+def _per_scene(value: _T | Sequence[_T], n: int, what: str) -> list[_T]:
+    """One value for every scene: a sequence of n, or one value for all."""
+    if isinstance(value, list | tuple | np.ndarray):
+        if len(value) != n:
+            raise ValueError(f"{len(value)} {what} for {n} scenes")
+        return list(value)
+    return [value] * n  # type: ignore[list-item]
+
+
+@dataclass
+class _Tracks:
+    """The scenes' tracks padded to one length with their last frame (a window past a track's end
+    reads its last frame, as `Track.window` clamps it)."""
+
+    xy: np.ndarray          # (N, P, 2)
+    yaw: np.ndarray         # (N, P)
+    action: np.ndarray      # (N, P, 3)
+    goal_pos: np.ndarray    # (N, P, 3)
+    goal_dir: np.ndarray    # (N, P, 2) facing direction of the goal yaw
+    goal_action: np.ndarray
+    length: np.ndarray      # (N,) each track's own length
+
+    @classmethod
+    def of(cls, tracks: list[Track], pad: int) -> _Tracks:
+        p = max(len(t) for t in tracks) + pad
+
+        def padded(get: Callable[[Track], np.ndarray]) -> np.ndarray:
+            return np.stack([np.concatenate([get(t), np.repeat(get(t)[-1:], p - len(t), 0)]) for t in tracks])
+
+        return cls(padded(lambda t: t.xy), padded(lambda t: t.yaw), padded(lambda t: t.action),
+                   padded(lambda t: t.goal_pos), facing_direction(padded(lambda t: t.goal_yaw)),
+                   padded(lambda t: t.goal_action), np.array([len(t) for t in tracks]))
+
+
+def _sensor_groups(scenes: list[Scene]) -> list[list[int]]:
+    """Scenes that see the same chair at the same pose (one sensor call per frame for each group)."""
+    groups: dict[tuple[int, bytes, bytes], list[int]] = {}
+    for k, s in enumerate(scenes):
+        key = (id(s.field), np.asarray(s.chair_pose, float).tobytes(), np.asarray(s.bounds, float).tobytes())
+        groups.setdefault(key, []).append(k)
+    return list(groups.values())
+
+
+def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequence[Scene],
+                  starts: np.ndarray | Sequence[np.ndarray], yaws: float | Sequence[float],
+                  frames: int | Sequence[int], stand_up: bool | Sequence[bool] = False,
+                  progress: Callable[[float], None] | None = None) -> list[dict[str, np.ndarray]]:
+    """`rollout.rollout` for N scenes at once: one dict per scene, the same keys and values as
+    `rollout` gives for that scene alone. `bodies`, `yaws`, `frames` and `stand_up` are one value
+    for all scenes or one per scene; `starts` is (N, 2) (or one (2,) start for all)."""
+    scenes = list(scenes)
+    n = len(scenes)
+    if n == 0:
+        return []
+    body_l = _per_scene(bodies, n, "bodies")
+    starts_a = np.asarray(starts, float)
+    start_l = [starts_a] * n if starts_a.ndim == 1 else _per_scene(list(starts_a), n, "starts")
+    yaw_l = [float(y) for y in _per_scene(yaws, n, "start yaws")]
+    frame_l = np.array([int(f) for f in _per_scene(frames, n, "frame counts")])
+    stand_l = [bool(s) for s in _per_scene(stand_up, n, "stand_up flags")]
+    tracks = [plan_track(s, b, st, y, int(f) + 1, su)
+              for s, b, st, y, f, su in zip(scenes, body_l, start_l, yaw_l, frame_l, stand_l, strict=True)]
+    tr = _Tracks.of(tracks, PIVOT_FRAME + 1)
+    baseline = is_baseline(models)
+    use_control = not baseline and models.controlnet is not None
+
+    # The state of every scene, as rollout.State holds it for one.
+    init = [standing_state(b, t.xy[0], float(t.yaw[0])) for b, t in zip(body_l, tracks, strict=True)]
+    joints = np.stack([s.joints for s in init])                  # (N, 24, 3)
+    glob = np.stack([s.glob_rot for s in init])                  # (N, 22, 3, 3)
+    prev = np.stack([s.prev_joints for s in init])
+    root = np.stack([s.root for s in init])
+    yaw = np.array([s.yaw for s in init])
+    phase, sitting = np.zeros(n), np.zeros(n, bool)
+    history = np.zeros((n, PIVOT_FRAME + 1, 2))                  # the hands' last 31 local phases
+    control = np.zeros((n, F.CONTROL_SIZE), np.float32)          # ControlNet's last C+
+    has_control = np.zeros(n, bool)
+    net_j = np.zeros((n, F.J_SIZE), np.float32)                  # PoseNet's own J, fed back
+    has_net_j = np.zeros(n, bool)
+    if use_control:
+        cstate = models.controlnet.init_state(n)
+        ch, cc = cstate.h.copy(), cstate.c.copy()
+    offsets = np.stack([b.offsets for b in body_l])
+    floor_foot = np.array([b.rest_joints[_FEET[0], 2] for b in body_l])
+    contacts = np.stack([s.contacts for s in scenes])            # (N, 2, 3), NaN rows: no contact
+    has_contact = ~np.isnan(contacts[:, :, 0])
+    contacts0 = np.nan_to_num(contacts)
+    stand_start = np.array([t.stand_start if t.stand_start is not None else -1 for t in tracks])
+    groups = _sensor_groups(scenes)
+    clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
+
+    out = [{"joints": np.empty((f, 24, 3)), "glob_rot": np.empty((f, NUM_NET_JOINTS, 3, 3)),
+            "local_rot": np.empty((f, 24, 3, 3)), "root": np.empty((f, 3)), "yaw": np.empty(f),
+            "phase": np.empty(f), "hand_phase": np.empty((f, 2)), "sitting": np.empty(f, bool),
+            "labels": np.empty((f, F.CONTACT_LABEL_SIZE), np.float32)} for f in frame_l]
+    total = int(frame_l.max())
+    everyone = np.arange(n)
+    for i in range(total):
+        rows = everyone if frame_l.min() > i else np.flatnonzero(frame_l > i)
+        a = len(rows)
+        # --- which hands ControlNet drives (rollout.control_active)
+        near = np.linalg.norm((tr.goal_pos[rows, i] - root[rows])[:, :2], axis=-1) < F.CONTROL_RADIUS
+        seat_goal = (stand_start[rows] < 0) | (i < stand_start[rows])
+        active = has_contact[rows] & (near & seat_goal)[:, None]
+        any_active = active.any(1)
+        # --- ControlNet (rollout.controlnet_step) on the scenes it drives
+        c_prev, c_prev_ok = control[rows].copy(), has_control[rows].copy()
+        step = any_active & use_control
+        new_phase = np.zeros((a, 2))
+        if step.any():
+            s = rows[step]
+            act = active[step]
+            rel = (joints[s][:, _HANDS] - contacts0[s])[:, None] * _LINE             # (S, 7, 2, 3)
+            line = np.einsum("fji,fkhj->fkhi", rot_z(yaw[s]), rel)
+            line = np.where(act[:, None, :, None], np.nan_to_num(line), 0.0).transpose(0, 2, 1, 3).reshape(len(s), -1)
+            keys = np.zeros((len(s), len(F.TRAJ_OFFSETS), 2))
+            keys[:, :PIVOT_FRAME // 5 + 1] = history[s, ::5]
+            fut = control[s, 42:].reshape(len(s), 2, _KEYS).transpose(0, 2, 1)[:, 1:]
+            keys[:, PIVOT_FRAME // 5 + 1:] = np.where(has_control[s][:, None, None], fut, 0.0)
+            window = np.where(act[:, None, :], keys, 0.0).transpose(0, 2, 1).reshape(len(s), -1)
+            state = type(cstate)(ch[:, s], cc[:, s])
+            c, state = models.controlnet.step(np.concatenate([line, window], 1), state)
+            c = _mask(c, act)
+            ch[:, s], cc[:, s] = state.h, state.c
+            control[s], has_control[s] = c, True
+            new_phase[step] = np.clip(c[:, 42::_KEYS], 0, 1)
+        history[rows, :-1] = history[rows, 1:]
+        history[rows, -1] = new_phase
+        # --- X_i (rollout.posenet_input)
+        r_root, r_yaw = root[rows], yaw[rows]
+        if baseline:
+            rel = np.swapaxes(rot_z(r_yaw), -1, -2) @ np.swapaxes(joints[rows][:, _HANDS] - contacts0[rows], -1, -2)
+            c_block = F.baseline_control(np.swapaxes(rel, -1, -2), active)
+        else:
+            # C_i: the plan made one frame earlier, or this frame's on the first one, else zero.
+            fresh = ~c_prev_ok & step
+            c_in = np.where(fresh[:, None], control[rows], c_prev)
+            from_net = c_prev_ok | step
+            c_block = _anchor(_mask(c_in, active), joints[rows][:, _HANDS], contacts0[rows], r_yaw, active, from_net)
+        cub = np.empty((a, F.CUBOID_SIZE))
+        cyl = np.empty((a, F.CYLINDER_SIZE))
+        pos_of = {int(r): k for k, r in enumerate(rows)}
+        for g in groups:
+            ids = [pos_of[k] for k in g if k in pos_of]
+            if ids:
+                sc = scenes[g[0]]
+                cub[ids], cyl[ids] = sensors.sense(sc.field, sc.bounds, sc.chair_pose, r_root[ids], r_yaw[ids])
+        if has_net_j[rows].all():
+            j_block = net_j[rows]
+        else:
+            j_block = np.where(has_net_j[rows][:, None], net_j[rows],
+                               F.joint_block(joints[rows], glob[rows], r_root, r_yaw, prev[rows]))
+        keys_t = np.maximum(i + F.TRAJ_OFFSETS, 0)                                  # (13,)
+        k_root = np.concatenate([tr.xy[rows][:, keys_t], np.zeros((a, len(keys_t), 1))], -1)
+        p_root = np.concatenate([tr.xy[rows, i], np.zeros((a, 1))], -1)
+        p_yaw = tr.yaw[rows, i]
+        t_pos = F.to_root(k_root, p_root, p_yaw)[..., :2]
+        t_dir = F.dirs_to_root(facing_direction(tr.yaw[rows][:, keys_t]), p_yaw)
+        t_block = np.concatenate([t_pos, t_dir, tr.action[rows][:, keys_t]], -1).reshape(a, -1)
+        g_rel = np.einsum("fji,fkj->fki", rot_z(p_yaw), tr.goal_pos[rows][:, keys_t] - k_root)
+        g_dir = F.dirs_to_root(tr.goal_dir[rows][:, keys_t], p_yaw)
+        g_block = np.concatenate([g_rel, g_dir, tr.goal_action[rows][:, keys_t]], -1).reshape(a, -1)
+        x = np.concatenate([j_block, t_block, g_block, F.phase_block(phase[rows]), c_block, cub, cyl], 1)
+        y = models.posenet(clip_to_data(models, x))
+        # --- to frame i+1 (rollout.apply_output)
+        nxt = np.minimum(i + 1, tr.length[rows] - 1)
+        n_root = np.concatenate([tr.xy[rows, nxt], np.zeros((a, 1))], -1)
+        n_yaw = tr.yaw[rows, nxt]
+        rot = rot_z(n_yaw)
+        j = y[:, _J].reshape(a, NUM_NET_JOINTS, 12)
+        pelvis = (j[:, 0, None, :3] @ np.swapaxes(rot, -1, -2))[:, 0] + n_root
+        glob22 = rot[:, None] @ sixd_to_matrix(j[:, :, 3:9])
+        local = global_to_local(np.concatenate([glob22, glob22[:, [PARENTS[22], PARENTS[23]]]], 1))
+        for k, r in enumerate(rows):
+            ck = clocks[r]
+            ck.phase, ck.sitting = phase_clock(i, y[k, _PHI], ck, tracks[r])
+            phase[r], sitting[r] = ck.phase, ck.sitting
+        g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows])
+        lift = np.where(sitting[rows], 1.0 - phase[rows], 1.0)
+        shift = (floor_foot[rows] - j_new[:, _FEET, 2].min(1)) * lift
+        j_new[..., 2] += shift[:, None]
+        nj = y[:, _J].copy()
+        nj.reshape(a, NUM_NET_JOINTS, 12)[:, :, 2] += shift.astype(np.float32)[:, None]
+        prev[rows], joints[rows], glob[rows] = joints[rows], j_new, g_new[:, :NUM_NET_JOINTS]
+        root[rows], yaw[rows] = n_root, n_yaw
+        net_j[rows], has_net_j[rows] = nj, True
+        labels = y[:, _LABELS]
+        for k, r in enumerate(rows):
+            o = out[r]
+            o["joints"][i], o["glob_rot"][i], o["local_rot"][i] = j_new[k], g_new[k, :NUM_NET_JOINTS], local[k]
+            o["root"][i], o["yaw"][i], o["phase"][i] = n_root[k], n_yaw[k], phase[r]
+            o["hand_phase"][i], o["sitting"][i], o["labels"][i] = history[r, -1], sitting[r], labels[k]
+        if progress is not None and ((i + 1) % F.FPS == 0 or i + 1 == total):
+            progress((i + 1) / total)
+    for o, t in zip(out, tracks, strict=True):
+        o["events"] = np.array([t.sit_start, t.seated, t.stand_start or -1, t.stood or -1])
+    return out
+
+
+def _mask(control: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """rollout._mask_control for rows: a hand that is not driven gets a zero C."""
+    out = control.copy()
+    for h in range(2):
+        off = ~active[:, h]
+        out[off, h * 21:(h + 1) * 21] = 0.0
+        out[off, 42 + h * 7:42 + (h + 1) * 7] = 0.0
+    return out
+
+
+def _anchor(control: np.ndarray, hands: np.ndarray, contacts: np.ndarray, yaw: np.ndarray, active: np.ndarray,
+            float32: np.ndarray) -> np.ndarray:
+    """rollout._anchor_control for rows (C's key 0 on the palm now); `float32` marks the rows whose C
+    came from ControlNet (float32, so the corrected keys are rounded to float32 as there) rather
+    than the float64 zeros."""
+    out = control.astype(np.float64)
+    if not active.any():
+        return out
+    rel = (hands - contacts) @ rot_z(yaw)                                  # (A, 2, 3) in the root frame
+    keys = out[:, :42].reshape(len(out), 2, _KEYS, 3)
+    moved = keys + np.where(active[:, :, None, None], (rel[:, :, None, :] - keys[:, :, :1]) * _FADE, 0.0)
+    moved = np.where(float32[:, None, None, None], moved.astype(np.float32).astype(np.float64), moved)
+    keys[:] = np.where(active[:, :, None, None], moved, keys)
+    return out
+
+
+# ---------------------------------------------------------------- variants (the add-on's "Bake variants")
+
+def synthesize_variants(models: Models, bodies: Body | Sequence[Body], scenes: Sequence[Scene],
+                        starts: np.ndarray | Sequence[np.ndarray], yaws: float | Sequence[float], *,
+                        seconds: float = 16.0, stand_up: bool | Sequence[bool] = False, contact_lock: bool = True,
+                        styles: str | Sequence[str] = "idle",
+                        progress: Callable[[float], None] | None = None) -> list[Motion]:
+    """`rollout.synthesize` for N scenes in one batched rollout: one Motion per scene, each with the
+    same post-processing (seated style, contact lock) as `synthesize` gives it alone."""
+    from .rollout import finish_motion
+
+    scenes = list(scenes)
+    n = len(scenes)
+    style_l = _per_scene(styles, n, "styles")
+    for s in style_l:
+        if s not in SEATED_STYLES:
+            raise ValueError(f"unknown seated style {s!r}; one of {', '.join(SEATED_STYLES)}")
+    if models.posenet is None:
+        raise ValueError(f"{models.path} holds no PoseNet")
+    frames = int(round(seconds * F.FPS))
+    if frames < 1:
+        raise ValueError("seconds must be positive")
+    starts_a = np.asarray(starts, float)
+    starts_a = np.repeat(starts_a[None, :2], n, 0) if starts_a.ndim == 1 else starts_a[:, :2]
+    body_l = _per_scene(bodies, n, "bodies")
+    outs = rollout_batch(models, body_l, scenes, starts_a, yaws, frames, stand_up, progress)
+    return [finish_motion(o, b, s, frames, contact_lock, st)
+            for o, b, s, st in zip(outs, body_l, scenes, style_l, strict=True)]
