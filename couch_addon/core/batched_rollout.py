@@ -56,6 +56,9 @@ _FADE = np.linspace(1.0, 0.0, _KEYS)[:, None]
 _LINE = np.linspace(1.0, 0.0, _KEYS)[None, :, None, None]
 _OUT = F.POSENET_OUTPUT
 _J, _PHI, _LABELS = _OUT.slice("J"), _OUT.slice("Phi"), _OUT.slice("contacts")
+_IN = F.POSENET_INPUT
+_XJ, _XT, _XG, _XPHI, _XC, _XI, _XE = (_IN.slice(b) for b in ("J", "T", "G", "Phi", "C", "I", "E"))
+_CHUNK = 32     # frames of track-only inputs computed at once (bounds their memory: 110 kB a frame a scene)
 
 
 def _per_scene(value: _T | Sequence[_T], n: int, what: str) -> list[_T]:
@@ -136,7 +139,6 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     control = np.zeros((n, F.CONTROL_SIZE), np.float32)          # ControlNet's last C+
     has_control = np.zeros(n, bool)
     net_j = np.zeros((n, F.J_SIZE), np.float32)                  # PoseNet's own J, fed back
-    has_net_j = np.zeros(n, bool)
     if use_control:
         cstate = models.controlnet.init_state(n)
         ch, cc = cstate.h.copy(), cstate.c.copy()
@@ -149,17 +151,29 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     groups = _sensor_groups(scenes)
     clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
 
-    out = [{"joints": np.empty((f, 24, 3)), "glob_rot": np.empty((f, NUM_NET_JOINTS, 3, 3)),
-            "local_rot": np.empty((f, 24, 3, 3)), "root": np.empty((f, 3)), "yaw": np.empty(f),
-            "phase": np.empty(f), "hand_phase": np.empty((f, 2)), "sitting": np.empty(f, bool),
-            "labels": np.empty((f, F.CONTACT_LABEL_SIZE), np.float32)} for f in frame_l]
     total = int(frame_l.max())
-    everyone = np.arange(n)
+    rec = {"joints": np.empty((n, total, 24, 3)), "glob_rot": np.empty((n, total, NUM_NET_JOINTS, 3, 3)),
+           "local_rot": np.empty((n, total, 24, 3, 3)), "root": np.empty((n, total, 3)), "yaw": np.empty((n, total)),
+           "phase": np.empty((n, total)), "hand_phase": np.empty((n, total, 2)), "sitting": np.empty((n, total), bool),
+           "labels": np.empty((n, total, F.CONTACT_LABEL_SIZE), np.float32)}
+    x_static = np.empty(0)
+    chunk_start = 0
     for i in range(total):
-        rows = everyone if frame_l.min() > i else np.flatnonzero(frame_l > i)
-        a = len(rows)
+        # Every scene still running: a slice (views, no copies) while all are.
+        rows_a = np.arange(n) if frame_l.min() > i else np.flatnonzero(frame_l > i)
+        rows: slice | np.ndarray = slice(None) if len(rows_a) == n else rows_a
+        a = len(rows_a)
+        if i == chunk_start or x_static.shape[0] != a:
+            # The parts of X that follow from the track alone (root on the track: T, G, I, E), for
+            # the next _CHUNK frames of every running scene in a few vectorised calls.
+            chunk_start = i
+            x_static = _static_inputs(tr, scenes, groups, rows_a, i, min(total, i + _CHUNK))
+        k = i - chunk_start
+        if k + 1 == x_static.shape[1]:
+            chunk_start = i + 1
+        r_root, r_yaw = root[rows], yaw[rows]
         # --- which hands ControlNet drives (rollout.control_active)
-        near = np.linalg.norm((tr.goal_pos[rows, i] - root[rows])[:, :2], axis=-1) < F.CONTROL_RADIUS
+        near = np.linalg.norm((tr.goal_pos[rows_a, i] - r_root)[:, :2], axis=-1) < F.CONTROL_RADIUS
         seat_goal = (stand_start[rows] < 0) | (i < stand_start[rows])
         active = has_contact[rows] & (near & seat_goal)[:, None]
         any_active = active.any(1)
@@ -168,72 +182,54 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         step = any_active & use_control
         new_phase = np.zeros((a, 2))
         if step.any():
-            s = rows[step]
+            sel = rows_a[step]
             act = active[step]
-            rel = (joints[s][:, _HANDS] - contacts0[s])[:, None] * _LINE             # (S, 7, 2, 3)
-            line = np.einsum("fji,fkhj->fkhi", rot_z(yaw[s]), rel)
-            line = np.where(act[:, None, :, None], np.nan_to_num(line), 0.0).transpose(0, 2, 1, 3).reshape(len(s), -1)
-            keys = np.zeros((len(s), len(F.TRAJ_OFFSETS), 2))
-            keys[:, :PIVOT_FRAME // 5 + 1] = history[s, ::5]
-            fut = control[s, 42:].reshape(len(s), 2, _KEYS).transpose(0, 2, 1)[:, 1:]
-            keys[:, PIVOT_FRAME // 5 + 1:] = np.where(has_control[s][:, None, None], fut, 0.0)
-            window = np.where(act[:, None, :], keys, 0.0).transpose(0, 2, 1).reshape(len(s), -1)
-            state = type(cstate)(ch[:, s], cc[:, s])
+            rel = (joints[sel][:, _HANDS] - contacts0[sel])[:, None] * _LINE           # (S, 7, 2, 3)
+            line = np.einsum("fji,fkhj->fkhi", rot_z(yaw[sel]), rel)
+            line = np.where(act[:, None, :, None], np.nan_to_num(line), 0.0).transpose(0, 2, 1, 3).reshape(len(sel), -1)
+            keys = np.zeros((len(sel), len(F.TRAJ_OFFSETS), 2))
+            keys[:, :PIVOT_FRAME // 5 + 1] = history[sel, ::5]
+            fut = control[sel, 42:].reshape(len(sel), 2, _KEYS).transpose(0, 2, 1)[:, 1:]
+            keys[:, PIVOT_FRAME // 5 + 1:] = np.where(has_control[sel][:, None, None], fut, 0.0)
+            window = np.where(act[:, None, :], keys, 0.0).transpose(0, 2, 1).reshape(len(sel), -1)
+            state = type(cstate)(ch[:, sel], cc[:, sel])
             c, state = models.controlnet.step(np.concatenate([line, window], 1), state)
             c = _mask(c, act)
-            ch[:, s], cc[:, s] = state.h, state.c
-            control[s], has_control[s] = c, True
+            ch[:, sel], cc[:, sel] = state.h, state.c
+            control[sel], has_control[sel] = c, True
             new_phase[step] = np.clip(c[:, 42::_KEYS], 0, 1)
         history[rows, :-1] = history[rows, 1:]
         history[rows, -1] = new_phase
-        # --- X_i (rollout.posenet_input)
-        r_root, r_yaw = root[rows], yaw[rows]
+        # --- X_i (rollout.posenet_input): the track's parts precomputed, then J, Phi and C
+        x = x_static[:, k].copy()
+        hands = joints[rows][:, _HANDS]
         if baseline:
-            rel = np.swapaxes(rot_z(r_yaw), -1, -2) @ np.swapaxes(joints[rows][:, _HANDS] - contacts0[rows], -1, -2)
-            c_block = F.baseline_control(np.swapaxes(rel, -1, -2), active)
+            rel = np.swapaxes(rot_z(r_yaw), -1, -2) @ np.swapaxes(hands - contacts0[rows], -1, -2)
+            x[:, _XC] = F.baseline_control(np.swapaxes(rel, -1, -2), active)
         else:
             # C_i: the plan made one frame earlier, or this frame's on the first one, else zero.
             fresh = ~c_prev_ok & step
             c_in = np.where(fresh[:, None], control[rows], c_prev)
-            from_net = c_prev_ok | step
-            c_block = _anchor(_mask(c_in, active), joints[rows][:, _HANDS], contacts0[rows], r_yaw, active, from_net)
-        cub = np.empty((a, F.CUBOID_SIZE))
-        cyl = np.empty((a, F.CYLINDER_SIZE))
-        pos_of = {int(r): k for k, r in enumerate(rows)}
-        for g in groups:
-            ids = [pos_of[k] for k in g if k in pos_of]
-            if ids:
-                sc = scenes[g[0]]
-                cub[ids], cyl[ids] = sensors.sense(sc.field, sc.bounds, sc.chair_pose, r_root[ids], r_yaw[ids])
-        if has_net_j[rows].all():
-            j_block = net_j[rows]
+            x[:, _XC] = _anchor(_mask(c_in, active), hands, contacts0[rows], r_yaw, active, c_prev_ok | step)
+        if i > 0:
+            x[:, _XJ] = net_j[rows]
         else:
-            j_block = np.where(has_net_j[rows][:, None], net_j[rows],
-                               F.joint_block(joints[rows], glob[rows], r_root, r_yaw, prev[rows]))
-        keys_t = np.maximum(i + F.TRAJ_OFFSETS, 0)                                  # (13,)
-        k_root = np.concatenate([tr.xy[rows][:, keys_t], np.zeros((a, len(keys_t), 1))], -1)
-        p_root = np.concatenate([tr.xy[rows, i], np.zeros((a, 1))], -1)
-        p_yaw = tr.yaw[rows, i]
-        t_pos = F.to_root(k_root, p_root, p_yaw)[..., :2]
-        t_dir = F.dirs_to_root(facing_direction(tr.yaw[rows][:, keys_t]), p_yaw)
-        t_block = np.concatenate([t_pos, t_dir, tr.action[rows][:, keys_t]], -1).reshape(a, -1)
-        g_rel = np.einsum("fji,fkj->fki", rot_z(p_yaw), tr.goal_pos[rows][:, keys_t] - k_root)
-        g_dir = F.dirs_to_root(tr.goal_dir[rows][:, keys_t], p_yaw)
-        g_block = np.concatenate([g_rel, g_dir, tr.goal_action[rows][:, keys_t]], -1).reshape(a, -1)
-        x = np.concatenate([j_block, t_block, g_block, F.phase_block(phase[rows]), c_block, cub, cyl], 1)
+            x[:, _XJ] = F.joint_block(joints[rows], glob[rows], r_root, r_yaw, prev[rows])
+        x[:, _XPHI] = F.phase_block(phase[rows])
         y = models.posenet(clip_to_data(models, x))
         # --- to frame i+1 (rollout.apply_output)
         nxt = np.minimum(i + 1, tr.length[rows] - 1)
-        n_root = np.concatenate([tr.xy[rows, nxt], np.zeros((a, 1))], -1)
-        n_yaw = tr.yaw[rows, nxt]
+        n_root = np.zeros((a, 3))
+        n_root[:, :2] = tr.xy[rows_a, nxt]
+        n_yaw = tr.yaw[rows_a, nxt]
         rot = rot_z(n_yaw)
         j = y[:, _J].reshape(a, NUM_NET_JOINTS, 12)
         pelvis = (j[:, 0, None, :3] @ np.swapaxes(rot, -1, -2))[:, 0] + n_root
         glob22 = rot[:, None] @ sixd_to_matrix(j[:, :, 3:9])
         local = global_to_local(np.concatenate([glob22, glob22[:, [PARENTS[22], PARENTS[23]]]], 1))
-        for k, r in enumerate(rows):
+        for kk, r in enumerate(rows_a):
             ck = clocks[r]
-            ck.phase, ck.sitting = phase_clock(i, y[k, _PHI], ck, tracks[r])
+            ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r])
             phase[r], sitting[r] = ck.phase, ck.sitting
         g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows])
         lift = np.where(sitting[rows], 1.0 - phase[rows], 1.0)
@@ -243,18 +239,48 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         nj.reshape(a, NUM_NET_JOINTS, 12)[:, :, 2] += shift.astype(np.float32)[:, None]
         prev[rows], joints[rows], glob[rows] = joints[rows], j_new, g_new[:, :NUM_NET_JOINTS]
         root[rows], yaw[rows] = n_root, n_yaw
-        net_j[rows], has_net_j[rows] = nj, True
-        labels = y[:, _LABELS]
-        for k, r in enumerate(rows):
-            o = out[r]
-            o["joints"][i], o["glob_rot"][i], o["local_rot"][i] = j_new[k], g_new[k, :NUM_NET_JOINTS], local[k]
-            o["root"][i], o["yaw"][i], o["phase"][i] = n_root[k], n_yaw[k], phase[r]
-            o["hand_phase"][i], o["sitting"][i], o["labels"][i] = history[r, -1], sitting[r], labels[k]
+        net_j[rows] = nj
+        for key, v in (("joints", j_new), ("glob_rot", g_new[:, :NUM_NET_JOINTS]), ("local_rot", local),
+                       ("root", n_root), ("yaw", n_yaw), ("phase", phase[rows]), ("hand_phase", history[rows, -1]),
+                       ("sitting", sitting[rows]), ("labels", y[:, _LABELS])):
+            rec[key][rows, i] = v
         if progress is not None and ((i + 1) % F.FPS == 0 or i + 1 == total):
             progress((i + 1) / total)
+    out = [{key: v[k, :f] for key, v in rec.items()} for k, f in enumerate(frame_l)]
     for o, t in zip(out, tracks, strict=True):
         o["events"] = np.array([t.sit_start, t.seated, t.stand_start or -1, t.stood or -1])
     return out
+
+
+def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], rows: np.ndarray, i0: int,
+                   i1: int) -> np.ndarray:
+    """(A, i1 - i0, D) PoseNet inputs of frames i0..i1-1 with T, G, I and E filled in: they depend
+    only on the track (the root is on it), so they are computed for many frames at once."""
+    a, m = len(rows), i1 - i0
+    frames = np.arange(i0, i1)
+    x = np.empty((a, m, _IN.size))
+    keys = np.maximum(frames[:, None] + F.TRAJ_OFFSETS[None], 0)                  # (m, 13)
+    r = rows[:, None, None]
+    k_root = np.concatenate([tr.xy[r, keys], np.zeros((a, m, len(F.TRAJ_OFFSETS), 1))], -1)   # (A, m, 13, 3)
+    p_root = np.concatenate([tr.xy[rows[:, None], frames], np.zeros((a, m, 1))], -1).reshape(a * m, 3)
+    p_yaw = tr.yaw[rows[:, None], frames].reshape(-1)
+    k_root = k_root.reshape(a * m, len(F.TRAJ_OFFSETS), 3)
+    t_pos = F.to_root(k_root, p_root, p_yaw)[..., :2]
+    t_dir = F.dirs_to_root(facing_direction(tr.yaw[r, keys].reshape(a * m, -1)), p_yaw)
+    x[:, :, _XT] = np.concatenate([t_pos, t_dir, tr.action[r, keys].reshape(a * m, -1, 3)], -1).reshape(a, m, -1)
+    g_rel = np.einsum("fji,fkj->fki", rot_z(p_yaw), tr.goal_pos[r, keys].reshape(a * m, -1, 3) - k_root)
+    g_dir = F.dirs_to_root(tr.goal_dir[r, keys].reshape(a * m, -1, 2), p_yaw)
+    x[:, :, _XG] = np.concatenate([g_rel, g_dir, tr.goal_action[r, keys].reshape(a * m, -1, 3)], -1).reshape(a, m, -1)
+    where = {int(s): k for k, s in enumerate(rows)}
+    for g in groups:
+        ids = [where[s] for s in g if s in where]
+        if ids:
+            sc = scenes[g[0]]
+            cub, cyl = sensors.sense(sc.field, sc.bounds, sc.chair_pose, p_root.reshape(a, m, 3)[ids].reshape(-1, 3),
+                                     p_yaw.reshape(a, m)[ids].reshape(-1))
+            x[ids, :, _XI] = cub.reshape(len(ids), m, -1)
+            x[ids, :, _XE] = cyl.reshape(len(ids), m, -1)
+    return x
 
 
 def _mask(control: np.ndarray, active: np.ndarray) -> np.ndarray:

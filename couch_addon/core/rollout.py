@@ -391,7 +391,20 @@ def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_y
             ) -> dict[str, np.ndarray]:
     """Synthesise `frames` frames; returns world joints (T, 24, 3), global rotations (T, 22, 3, 3),
     local rotations (T, 24, 3, 3), root (T, 3), yaw (T,), phase (T,), hand phases (T, 2), sitting
-    (T,), predicted contact labels (T, 5), and the track's event frames."""
+    (T,), predicted contact labels (T, 5), and the track's event frames.
+
+    Runs as a batch of one through `batched_rollout.rollout_batch` (the same steps as
+    `rollout_reference`, with the track-only inputs precomputed and fewer numpy calls a frame)."""
+    from .batched_rollout import rollout_batch
+
+    return rollout_batch(models, body, [scene], [np.asarray(start, float)], start_yaw, frames, stand_up, progress)[0]
+
+
+def rollout_reference(models: Models, body: Body, scene: Scene, start: np.ndarray, start_yaw: float,
+                      frames: int, stand_up: bool = False, progress: Callable[[float], None] | None = None,
+                      ) -> dict[str, np.ndarray]:
+    """The rollout one step at a time through `posenet_input`, `controlnet_step` and `apply_output`:
+    the readable definition that `rollout` (batched) must reproduce (tests compare them)."""
     track = plan_track(scene, body, start, start_yaw, frames + 1, stand_up)
     st = standing_state(body, track.xy[0], float(track.yaw[0]))
     baseline = is_baseline(models)

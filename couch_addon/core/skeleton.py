@@ -281,7 +281,36 @@ def matrix_to_6d(m: np.ndarray) -> np.ndarray:
 
 def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any 6 numbers give a valid rotation (a zero first
-    column falls back to +X, a second column parallel to the first to the axis least aligned)."""
+    column falls back to +X, a second column parallel to the first to the axis least aligned).
+    The fallbacks are only computed where needed and the cross product is written out: the same
+    numbers as the plain formulas, a third of the numpy calls (the rollout calls this every frame)."""
+    d6 = np.asarray(d6, dtype=np.float64)
+    a_raw = d6[..., 0:3]
+    na = np.linalg.norm(a_raw, axis=-1, keepdims=True)
+    if (na < 1e-9).any():
+        a_raw = np.where(na < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
+        na = np.linalg.norm(a_raw, axis=-1, keepdims=True)
+    a = a_raw / np.maximum(na, 1e-12)
+    b_raw = d6[..., 3:6] - np.sum(a * d6[..., 3:6], -1, keepdims=True) * a
+    nb = np.linalg.norm(b_raw, axis=-1, keepdims=True)
+    if (nb < 1e-9).any():
+        fallback = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
+        fallback = fallback - np.sum(a * fallback, -1, keepdims=True) * a
+        b_raw = np.where(nb < 1e-9, fallback, b_raw)
+        nb = np.linalg.norm(b_raw, axis=-1, keepdims=True)
+    b = b_raw / np.maximum(nb, 1e-12)
+    out = np.empty(a.shape + (3,))
+    out[..., 0], out[..., 1] = a, b
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0, 2] = a1 * b2 - a2 * b1               # a x b, as np.cross computes it
+    out[..., 1, 2] = a2 * b0 - a0 * b2
+    out[..., 2, 2] = a0 * b1 - a1 * b0
+    return out
+
+
+def _sixd_to_matrix_reference(d6: np.ndarray) -> np.ndarray:
+    """The plain formulas of `sixd_to_matrix` (tests compare the two)."""
     d6 = np.asarray(d6, dtype=np.float64)
     a_raw = d6[..., 0:3]
     a_raw = np.where(np.linalg.norm(a_raw, axis=-1, keepdims=True) < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
