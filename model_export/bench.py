@@ -9,6 +9,10 @@ Prints ``name: value`` lines:
   frame, contact lock off) for a `--seconds` clip on a held-out chair with ContactNet contacts,
   after a warm-up; best of `--repeats`. Also ``rollout_16s_seconds`` (the clip's wall time) and
   ``field_build_seconds`` (the chair's MeshField, once per chair).
+- ``variants8_seconds``: 8 variants (ContactNet samples 0-7, starts 0.25 m apart) of a 16 s clip in
+  one batched rollout (`batched_rollout.synthesize_variants`, contact lock off), best of
+  `--repeats`, beside ``single16_seconds``, one such clip alone, from the same run; their ratio is
+  ``variants8_ratio`` (sequential takes would be 8). ``rollout_to_nets`` is rollout_fps / nets_fps.
 - ``nets_fps``: one PoseNet call plus one ControlNet step, batch 1 (`model_export.bench_nets`),
   with ``posenet_fps`` and ``controlnet_fps``.
 - with ``--blender``: ``bake_16s_seconds``, the wall time from contacts to keys inside the bpy
@@ -37,6 +41,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from couch_addon.core.batched_rollout import synthesize_variants  # noqa: E402
 from couch_addon.core.nets import Models, load_models  # noqa: E402
 from couch_addon.core.procedural_chairs import Chair, chair_by_id, chair_to_world  # noqa: E402
 from couch_addon.core.rollout import make_scene, sample_contacts, synthesize  # noqa: E402
@@ -74,8 +79,27 @@ def bench_rollout(models: Models, chair: Chair, seconds: float, repeats: int) ->
         motion = synthesize(models, body, scene, START, START_YAW, seconds=seconds, contact_lock=False)
         best = min(best, time.perf_counter() - t0)
         frames = motion.frames
-    return {"rollout_fps": frames / best, "rollout_16s_seconds": best * 16.0 / seconds,
-            "field_build_seconds": build}
+    result = {"rollout_fps": frames / best, "rollout_16s_seconds": best * 16.0 / seconds,
+              "field_build_seconds": build}
+    return result | bench_variants(models, body, field, chair, repeats)
+
+
+def bench_variants(models: Models, body: object, field: MeshField, chair: Chair, repeats: int, n: int = 8,
+                   seconds: float = 16.0) -> dict[str, float]:
+    """variants8_seconds and single16_seconds (see the module docstring), timed back to back."""
+    contacts = sample_contacts(models, field, POSE, n=n, seed=0)
+    goal = _seat_goal(chair, body.height)
+    scenes = [make_scene(field, POSE, goal, c) for c in contacts]
+    starts = START[None] + np.array([[0.25 * (k - n / 2), 0.0] for k in range(n)])
+    single = variants = float("inf")
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        synthesize(models, body, scenes[0], starts[0], START_YAW, seconds=seconds, contact_lock=False)
+        single = min(single, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        synthesize_variants(models, body, scenes, starts, START_YAW, seconds=seconds, contact_lock=False)
+        variants = min(variants, time.perf_counter() - t0)
+    return {f"variants{n}_seconds": variants, "single16_seconds": single, f"variants{n}_ratio": variants / single}
 
 
 # ---------------------------------------------------------------- inside Blender
@@ -151,6 +175,7 @@ def main(argv: list[str] | None = None) -> None:
     result: dict[str, float | str] = {}
     result.update(bench_rollout(models, chair_by_id(args.chair), args.seconds, args.repeats))
     result.update(bench_nets.bench(models, args.frames))
+    result["rollout_to_nets"] = float(result["rollout_fps"]) / float(result["nets_fps"])
     if args.blender:
         result.update(bench_blender(args.chair, args.seconds, args.repeats, args.model))
     for name, value in result.items():

@@ -241,3 +241,21 @@ def use_take(arm: bpy.types.Object, action: bpy.types.Action) -> None:
     slot = next((sl for sl in slots if sl.name_display == arm.name), slots[0] if slots else None)
     if slot is not None and arm.animation_data.action_slot != slot:
         arm.animation_data.action_slot = slot
+
+
+def save_image(pixels: np.ndarray, name: str, path: str) -> bpy.types.Image:
+    """An (H, W, 4) RGBA array (top row first, values 0..1) as an image datablock `name`, saved as
+    a PNG at `path` (absolute, or // for next to the .blend) and kept packed-free, so it opens in
+    the Image Editor and stays on disk; an image of that name is replaced."""
+    h, w = pixels.shape[:2]
+    old = bpy.data.images.get(name)
+    if old is not None:
+        bpy.data.images.remove(old)
+    img = bpy.data.images.new(name, w, h, alpha=True)
+    # Blender's pixels start at the bottom row.
+    img.pixels.foreach_set(np.ascontiguousarray(pixels[::-1], dtype=np.float32).reshape(-1))
+    img.filepath_raw = path
+    img.file_format = "PNG"
+    img.save()
+    img.use_fake_user = True
+    return img

@@ -595,6 +595,137 @@ class COUCH_OT_bake(_Operator):
         return {"FINISHED"}
 
 
+VARIANT_SHEET = "COUCH_variants"      # the contact sheet's image datablock
+
+
+def variant_inputs(models: Models, field: MeshField, est: ChairEstimate, goal: np.ndarray, contacts: np.ndarray,
+                   start: np.ndarray, yaw: float, count: int, seed: int, spread: float, style: str,
+                   vary_style: bool) -> tuple[list[Any], np.ndarray, list[str], list[str]]:
+    """The variants' scenes, starts, styles and a label each: variant k takes ContactNet sample k of
+    `seed` (where the model has a ContactNet; else the markers' contacts), a start `spread` metres
+    from the last one across the start's heading, and with `vary_style` the k-th style from `style`."""
+    from ..core.rollout import SEATED_STYLES
+
+    if models.contactnet is not None:
+        samples = sample_contacts(models, field, est.pose, n=count, seed=seed)
+    else:
+        samples = np.repeat(contacts[None], count, 0)
+    if models.contactnet is None and spread == 0.0 and not vary_style:
+        raise UserError("The model file has no ContactNet, so the variants would all be the same: set a Start "
+                        "spread or tick Vary style.")
+    side = np.array([np.cos(yaw), np.sin(yaw)])             # the start's left (it faces (sin, -cos) yaw)
+    starts = start[None] + (np.arange(count) - (count - 1) / 2)[:, None] * spread * side[None]
+    styles = list(SEATED_STYLES)
+    first = styles.index(style)
+    style_l = [styles[(first + k) % len(styles)] if vary_style else style for k in range(count)]
+    scenes, labels = [], []
+    for k in range(count):
+        c = samples[k].copy()
+        for h in range(2):   # a sample in the air goes onto the surface (as Sample contacts does)
+            off = float(field.distance(est.to_canonical(c[h][None]))[0]) if np.isfinite(c[h]).all() else 0.0
+            if off > MAX_CONTACT_DISTANCE:
+                c[h] = est.to_world(_snap_canonical(field, est.to_canonical(c[h][None])[0]))
+        scenes.append(make_scene(field, est.pose, goal, c))
+        hands = "+".join(n for n, on in zip(("L", "R"), np.isfinite(c[:, 0]), strict=True) if on) or "no hands"
+        labels.append(f"sample {k} ({hands})" if models.contactnet is not None else f"variant {k}")
+    return scenes, starts, style_l, labels
+
+
+def _snap_canonical(field: MeshField, p: np.ndarray, steps: int = 30) -> np.ndarray:
+    """A chair-frame point moved onto the field's surface along the distance gradient (no bpy)."""
+    q = np.asarray(p, float).copy()
+    for _ in range(steps):
+        d = float(field.signed_distance(q[None])[0])
+        if abs(d) < 0.005:
+            break
+        e = 1e-3
+        grad = np.array([(field.signed_distance((q + e * np.eye(3)[a])[None])[0] - d) / e for a in range(3)])
+        q -= d * grad / max(float(np.linalg.norm(grad)), 1e-9)
+    return q
+
+
+def sheet_path(path: str) -> str:
+    """The contact sheet's file: // next to a saved .blend, else the temp folder."""
+    import os
+    import tempfile
+
+    if path.startswith("//") and not bpy.data.filepath:
+        return os.path.join(tempfile.gettempdir(), os.path.basename(path[2:]) or "couch_variants.png")
+    return bpy.path.abspath(path)
+
+
+class COUCH_OT_bake_variants(_Operator):
+    """Synthesise several takes at once (different ContactNet samples, optionally starts and styles), key each as
+    a take and draw a contact sheet of their seated poses to choose from"""
+
+    bl_idname = "couch.bake_variants"
+    bl_label = "Bake variants"
+
+    count: bpy.props.IntProperty(name="Variants", default=0, min=0, max=16,
+                                 description="How many takes (0: the panel's Variants)")
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from ..core.batched_rollout import synthesize_variants
+        from ..core.contact_sheet import contact_sheet
+        from ..core.resample import resample_motion
+        from .bake import bake_action, save_image, use_take
+
+        t0 = time.perf_counter()
+        s = settings(context)
+        scene = context.scene
+        count = int(self.count) or int(s.variant_count)
+        chair, est = read_chair(context)
+        field = chair_field(est)
+        start, yaw = read_start(s, est, field)
+        contacts = read_contacts(s, est, field)
+        arm, info = read_armature(s)
+        body = info.body if info is not None else make_body(float(s.body_height))
+        models = load_models(context)
+        goal = sit_target(est, field, body)
+        tasks, starts, styles, labels = variant_inputs(models, field, est, goal, contacts, start, yaw, count,
+                                                       int(s.seed), float(s.variant_spread), str(s.style),
+                                                       bool(s.variant_styles))
+        try:
+            with _Progress(context, f"COUCH: synthesising {count} variants") as progress:
+                motions = synthesize_variants(models, body, tasks, starts, yaw, seconds=float(s.seconds),
+                                              stand_up=bool(s.stand_up), contact_lock=bool(s.contact_lock),
+                                              styles=styles, progress=progress)
+        except ValueError as e:
+            raise UserError(f"Synthesis failed: {e}") from e
+        for k, m in enumerate(motions):
+            if not np.isfinite(m.local_rot).all() or not np.isfinite(m.pelvis).all():
+                raise UserError(f"Variant {k} has non-finite poses: try another seed or start.")
+        fps = scene_fps(scene)
+        names, rest_fix = (None, None) if arm is None else (list(info.bone_names), info.rest_fix)
+        if arm is None:
+            arm = _create_body(body.height, couch_collection(context))
+        actions = []
+        for k, (m, st, label) in enumerate(zip(motions, styles, labels, strict=True)):
+            local_rot, pelvis = resample_motion(m.local_rot, m.pelvis, m.fps, fps)
+            actions.append(bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
+                                       name=f"COUCH_{chair.name}_{s.seed}_v{k}", bone_names=names, rest_fix=rest_fix,
+                                       info=f"{chair.name}, seed {s.seed}, variant {k}: {label}, {st}, "
+                                            f"{float(s.seconds):g} s at {fps:g} fps"
+                                            f"{', stand up' if s.stand_up else ''}"))
+        use_take(arm, actions[0])
+        last = int(s.frame_start) + len(pelvis) - 1
+        scene.frame_start = min(scene.frame_start, int(s.frame_start))
+        scene.frame_end = max(scene.frame_end, last)
+        s.armature = arm
+        sheet = contact_sheet(motions, est.pose, field.vertices, field.faces)
+        path = sheet_path(str(s.variant_sheet_path))
+        try:
+            image = save_image(sheet, VARIANT_SHEET, path)
+        except RuntimeError as e:
+            raise UserError(f"Could not write the contact sheet to {path}: {e}") from e
+        for a in actions:
+            a["couch_sheet"] = image.name
+        self.report({"INFO"}, f"Baked {count} takes in {time.perf_counter() - t0:.1f} s onto '{arm.name}' "
+                              f"({actions[0].name} .. {actions[-1].name}); contact sheet '{image.name}' at {path} "
+                              "(cells left to right, top to bottom, in take order)")
+        return {"FINISHED"}
+
+
 class COUCH_OT_render_preview(_Operator):
     """Render a quick Cycles preview of the chair and the body (a still, or the animation with Animation on)"""
 
@@ -677,7 +808,7 @@ class COUCH_OT_use_take(_Operator):
 classes = (
     COUCH_OT_estimate_chair, COUCH_OT_flip_front, COUCH_OT_add_start, COUCH_OT_add_contacts,
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
-    COUCH_OT_bake, COUCH_OT_render_preview, COUCH_OT_use_take, COUCH_OT_auto_map,
+    COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_use_take, COUCH_OT_auto_map,
 )
 
 

@@ -209,6 +209,18 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
         col.scale_y = 1.4
         col.enabled = s.chair is not None
         col.operator("couch.bake", icon="ANIM")
+        box = layout.column(align=True)
+        box.enabled = s.chair is not None
+        row = box.row(align=True)
+        row.operator("couch.bake_variants", icon="RENDERLAYERS")
+        row.prop(s, "variant_count", text="")
+        row = box.row(align=True)
+        row.prop(s, "variant_spread")
+        row.prop(s, "variant_styles")
+        box.prop(s, "variant_sheet_path")
+        sheet = bpy.data.images.get("COUCH_variants")
+        if sheet is not None:
+            _hint(layout, f"Contact sheet: image '{sheet.name}' (Image Editor)")
         if s.chair is None:
             _hint(layout, "Pick a chair mesh")
         elif s.start is None:

@@ -154,6 +154,19 @@ class CouchSettings(bpy.types.PropertyGroup):
     take_index: IntProperty(
         name="Take", default=-1, min=-1, update=_take_chosen,
         description="The take in the list (an index into the file's actions); choosing one plays it")
+    variant_count: IntProperty(
+        name="Variants", default=4, min=2, max=16,
+        description="How many takes Bake variants makes in one press (one batched synthesis)")
+    variant_spread: FloatProperty(
+        name="Start spread", default=0.0, min=0.0, max=2.0, unit="LENGTH", subtype="DISTANCE",
+        description="Variants start this far apart, side by side across the start's heading (0: all at the start)")
+    variant_styles: BoolProperty(
+        name="Vary style", default=False,
+        description="Give each variant the next seated style (from the chosen one on); off: all use the chosen one")
+    variant_sheet_path: StringProperty(
+        name="Contact sheet", default="//couch_variants.png", subtype="FILE_PATH",
+        description="Where Bake variants writes the contact sheet PNG (// = next to the .blend file; an unsaved "
+                    "file uses the temp folder)")
     heatmap_samples: IntProperty(
         name="Heatmap samples", default=256, min=1, max=4096,
         description="ContactNet samples the contact heatmap is made of")
