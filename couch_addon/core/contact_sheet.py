@@ -4,7 +4,9 @@ picks a take by looking rather than by playing each one.
 numpy only (Blender's Python has no matplotlib): segments are rasterised by sampling points along
 them. Each cell shows the chair's edges (grey), the take's seated pose (a frame after it has sat
 down; dark blue, the hands orange) and its contacts (red), in the chair's frame seen from the front
-left, so the cells are comparable. Cells run left to right, then top to bottom, in take order.
+left, so the cells are comparable; an inset in the top right corner shows the take's walk seen from
+above (the chair's footprint grey, the pelvis path blue). Cells run left to right, then top to
+bottom, in take order.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from .skeleton import PARENTS
 _VIEW_YAW = np.radians(35.0)           # the camera's turn about Z from straight in front of the seat
 _CHAIR, _BODY, _HAND, _CONTACT = (0.62, 0.62, 0.62), (0.10, 0.22, 0.55), (0.95, 0.55, 0.10), (0.85, 0.10, 0.10)
 _HAND_BONES = {20, 21, 22, 23}          # wrists and palms: drawn in the hand colour
+_PATH = (0.30, 0.55, 0.95)
 
 
 def seated_frame(motion: Motion) -> int:
@@ -81,6 +84,13 @@ def contact_sheet(motions: Sequence[Motion], chair_pose: np.ndarray, chair_verti
         q = (p - centre) * scale
         return np.stack([(k % cols) * cell + cell / 2 + q[..., 0], (k // cols) * cell + cell / 2 - q[..., 1]], -1)
 
+    # The insets: every take's pelvis path and the chair's footprint from above, one scale for all.
+    paths = [world_to_chair(m.pelvis[: max(seated_frame(m), 2)], pose)[:, :2] for m in motions]
+    chair2_top = np.asarray(chair_vertices, float)[edges][..., :2]
+    top = np.concatenate([chair2_top.reshape(-1, 2)] + paths)
+    top_scale = (0.9 * cell / 3) / max(float((top.max(0) - top.min(0)).max()), 1e-6)
+    chair2_top = chair2_top - (top.max(0) + top.min(0)) / 2
+    paths = [p - (top.max(0) + top.min(0)) / 2 for p in paths]
     bones = [(j, int(PARENTS[j])) for j in range(1, 24)]
     for k in range(n):
         _draw(img, to_px(chair2, k), _CHAIR, 1)
@@ -89,6 +99,7 @@ def contact_sheet(motions: Sequence[Motion], chair_pose: np.ndarray, chair_verti
         hand = np.array([[j2[a], j2[b]] for a, b in bones if a in _HAND_BONES])
         _draw(img, to_px(body, k), _BODY, 3)
         _draw(img, to_px(hand, k), _HAND, 3)
+        _inset(img, k, cols, cell, chair2_top, paths[k], top_scale)
         c2 = _project(contacts[k])
         _draw(img, to_px(np.stack([c2, c2], 1), k), _CONTACT, 7)
         # A thin frame around each cell keeps the takes apart.
@@ -96,3 +107,16 @@ def contact_sheet(motions: Sequence[Motion], chair_pose: np.ndarray, chair_verti
         img[y0, x0:x0 + cell, :3] = img[y0 + cell - 1, x0:x0 + cell, :3] = 0.8
         img[y0:y0 + cell, x0, :3] = img[y0:y0 + cell, x0 + cell - 1, :3] = 0.8
     return img
+
+
+def _inset(img: np.ndarray, k: int, cols: int, cell: int, chair_top: np.ndarray, path: np.ndarray,
+           scale: float) -> None:
+    """Cell k's top-right inset: the footprint's edges and the pelvis path, seen from above (+Y up)."""
+    size = cell // 3
+    cx, cy = (k % cols) * cell + cell - size / 2 - 2, (k // cols) * cell + size / 2 + 2
+
+    def px(p: np.ndarray) -> np.ndarray:
+        return np.stack([cx + p[..., 0] * scale, cy - p[..., 1] * scale], -1)
+
+    _draw(img, px(chair_top), _CHAIR, 1)
+    _draw(img, px(np.stack([path[:-1], path[1:]], 1)), _PATH, 2)
