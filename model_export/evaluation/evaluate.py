@@ -210,13 +210,13 @@ def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, 
             gt.setdefault(key, []).append(pts.reshape(-1))
             seats.setdefault(key, seat)
     gt_spreads, mins = [], []
-    for (cid, _), pairs in gt.items():
+    for (cid, seat_x), pairs in gt.items():
         p = np.array(pairs)
         if len(p) > 1:
             gt_spreads.append(metrics.mean_pairwise_distance(p) * 100)
         chair = chair_by_id(cid)
         v, f, _ = chair.mesh()
-        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed, seat=seats[(cid, _)])
+        s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed, seat=seats[(cid, seat_x)])
         for sample in s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6):
             mins.append(np.linalg.norm(p - sample, axis=-1).min() / np.sqrt(2) * 100)  # per-hand RMS
     return {"contactnet_apd_cm": float(np.mean(spreads)), "gt_contact_apd_cm": float(np.mean(gt_spreads)),
