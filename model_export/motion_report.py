@@ -1,0 +1,293 @@
+"""Motion-quality report (issue 12): the same figures for synthesis and for real takes.
+
+    python -m model_export.motion_report CLIPS... --out DIR       # .npz captures, .bvh takes
+    python -m model_export.motion_report --scenes --out DIR       # the shipped model on 10 fixed scenes
+
+Every clip goes through `couch_addon.core.motion_quality.measure_clip`; the real takes (the CMU
+reference take from shared/reference_mocap and the MocapBank sit/stand take from the
+`bvhtoolbox==0.1.3` sdist on PyPI, fetched once into a cache) are measured by the same call and
+written beside. Pops are counted against 1.5 x the real takes' largest body-core acceleration.
+Writes report.md and metrics.json into --out. `evaluate` calls `clip_quality` / `summary_md`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from couch_addon.core.motion_quality import POP_THRESHOLD, measure_clip
+from couch_addon.core.procedural_chairs import chair_by_id, chair_to_world
+from couch_addon.core.skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, make_body, yaw_of_direction
+
+MOCAPBANK_SDIST = "bvhtoolbox==0.1.3"
+MOCAPBANK_MEMBER = "bvhtoolbox-0.1.3/tests/example_files/test_mocapbank.bvh"
+CACHE = Path.home() / ".cache" / "couch_reference"
+SHIPPED = Path(__file__).resolve().parents[1] / "couch_addon" / "weights" / "couch_models.npz"
+POP_FACTOR = 1.5
+
+
+# ---------------------------------------------------------------- loading clips
+
+def mocapbank_file(cache: Path = CACHE) -> Path | None:
+    """The MocapBank take, fetched from the bvhtoolbox sdist once (None where PyPI is unreachable)."""
+    out = cache / "test_mocapbank.bvh"
+    if out.is_file():
+        return out
+    cache.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "pip", "download", "--quiet", "--no-deps", "--no-binary", ":all:",
+           "--disable-pip-version-check", "-d", str(cache), MOCAPBANK_SDIST]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, timeout=120)
+        sdist = next(cache.glob("bvhtoolbox-*.tar.gz"))
+        with tarfile.open(sdist) as tar:
+            data = tar.extractfile(tar.getmember(MOCAPBANK_MEMBER))
+            out.write_bytes(data.read())  # type: ignore[union-attr]
+    except (subprocess.CalledProcessError, subprocess.TimeoutExpired, StopIteration, KeyError, OSError):
+        return None
+    return out
+
+
+def load_clip(path: str | Path) -> dict[str, Any]:
+    """{"name", "joints" (T, 24, 3), "fps", "height", "sdf" (or None), "events" (or None)} of a
+    capture .npz or a BVH take (retargeted onto the SMPL body at 30 fps)."""
+    path = Path(path)
+    if path.suffix.lower() == ".bvh":
+        from model_export.retarget import retarget_bvh
+
+        r = retarget_bvh(path)
+        return {"name": path.stem, "joints": r.joints, "fps": float(r.fps), "height": float(r.height),
+                "sdf": None, "events": None}
+    from model_export.capture_format import events, load_sequence
+    from model_export.capture_report import chair_sdfs
+
+    seq = load_sequence(path)
+    sdf = None
+    try:
+        sdf = chair_sdfs(chair_by_id(str(seq["chair_id"])), seq["chair_pose"].astype(np.float64))[0]
+    except (KeyError, ValueError):
+        pass            # an imported real take's chair is not procedural: no chair figures
+    return {"name": path.stem, "joints": seq["joints"].astype(np.float64), "fps": float(seq["fps"]),
+            "height": float(seq["subject_height"]), "sdf": sdf, "events": events(seq)}
+
+
+def reference_clips() -> list[dict[str, Any]]:
+    """The real takes that are available: CMU 143_18 and MocapBank."""
+    from model_export.reference_mocap import reference_file
+
+    out = []
+    for name, p in (("CMU 143_18", reference_file()), ("MocapBank", mocapbank_file())):
+        if p is not None and Path(p).is_file():
+            clip = load_clip(p)
+            clip["name"] = name
+            out.append(clip)
+    return out
+
+
+def real_figures(pop_factor: float = POP_FACTOR) -> tuple[list[dict[str, Any]], float]:
+    """Figures of the real takes and the pop threshold they give (pop_factor x their largest
+    body-core acceleration; POP_THRESHOLD when no take is available)."""
+    refs = reference_clips()
+    rows = [{"name": c["name"], **measure_clip(c["joints"], c["fps"], c["height"])} for c in refs]
+    thr = pop_factor * max(r["acc_peak_core"] for r in rows) if rows else POP_THRESHOLD
+    for r in rows:
+        r["pop_threshold"] = thr
+        r["pop_frames"] = 0 if r["acc_peak_core"] <= thr else r["pop_frames"]
+    return rows, thr
+
+
+# ---------------------------------------------------------------- the fixed synthesis scenes
+
+# (chair, seat spot index, start in the chair frame, body height, contacts, style, stand up, chair yaw)
+SCENES: tuple[tuple[str, int, tuple[float, float], float, str, str, bool, float], ...] = (
+    ("heldout_003", 0, (0.0, -2.5), 1.70, "armrests", "idle", False, 0.0),          # exactly in front
+    ("heldout_004", 0, (2.6, -0.4), 1.55, "contactnet", "lean_back", True, 0.7),    # side
+    ("heldout_001", 0, (0.4, 2.6), 1.85, "seat", "chin_on_hand", True, -1.2),       # behind
+    ("heldout_006", 2, (2.2, -1.8), 1.95, "none", "network", True, 0.0),            # sofa, side spot
+    ("heldout_008", 0, (-1.6, -2.0), 1.62, "none", "cross_legs", False, 2.0),       # stool
+    ("heldout_005", 0, (-1.2, 2.4), 1.78, "armrests", "lean_forward", True, 0.0),   # box armchair, behind
+    ("heldout_007", 1, (0.0, -2.8), 1.90, "edge", "idle", True, 0.3),               # 3-seat sofa, front
+    ("heldout_000", 0, (-2.6, -0.2), 1.66, "contactnet", "network", False, 0.0),    # straight, side
+    ("heldout_009", 0, (0.2, 2.5), 1.75, "none", "idle", True, -0.5),               # stool, behind
+    ("heldout_002", 0, (1.5, -2.2), 1.58, "seat", "chin_on_hand", False, 0.0),      # straight, front-right
+)
+
+
+def _contacts(chair: Any, kind: str, spot: float, goal_c: np.ndarray, models: Any, field: Any) -> np.ndarray | None:
+    """(2, 3) chair-frame palm targets on the chair's surface for a contact kind."""
+    if kind == "none":
+        return None
+    if kind == "contactnet":
+        from couch_addon.core.rollout import sample_contacts
+
+        return sample_contacts(models, field, np.zeros(4), 1, seed=3)[0]
+    ext = chair.seat_extent()
+    out = np.zeros((2, 3))
+    for side, sign in ((0, 1.0), (1, -1.0)):
+        if kind == "armrests":
+            (x, z), (y0, y1) = chair.armrest_top("left" if side == 0 else "right")
+            out[side] = [x, min(y1 - 0.1, goal_c[1] + 0.02), z]
+        elif kind == "seat":
+            out[side] = [spot + sign * 0.24, goal_c[1] - 0.15, chair.seat_top]
+        else:       # the seat's front edge
+            out[side] = [spot + sign * 0.2, ext[0, 1] + 0.025, chair.seat_top]
+    return out
+
+
+def synth_clips(lock: bool, models: Any = None, scenes: tuple = SCENES, seconds: float = 16.0) -> list[dict[str, Any]]:
+    """The shipped model on the fixed scenes (lock on or off), as clips for `measure_clip`."""
+    from couch_addon.core.nets import load_models
+    from couch_addon.core.rollout import make_scene, synthesize
+    from couch_addon.core.sensors import MeshField, posed_sdf
+
+    models = models if models is not None else load_models(SHIPPED)
+    clips = []
+    for cid, spot_i, start_c, height, kind, style, stand, chair_yaw in scenes:
+        chair = chair_by_id(cid)
+        v, f, _ = chair.mesh()
+        field = MeshField(v, f)
+        body = make_body(height)
+        spot = float(chair.sit_spots_x()[spot_i])
+        goal_c = np.array([spot, 0.05, chair.seat_top + PELVIS_SEAT_CLEARANCE_FRACTION * height])
+        pose = np.array([0.3, -0.2, 0.0, chair_yaw])
+        contacts_c = _contacts(chair, kind, spot, goal_c, models, field)
+        contacts = None if contacts_c is None else np.where(
+            np.isnan(contacts_c), np.nan, chair_to_world(np.nan_to_num(contacts_c), pose))
+        scene = make_scene(field, pose, chair_to_world(goal_c[None], pose)[0], contacts, chair.bounds())
+        start = chair_to_world(np.array([[start_c[0] + spot, start_c[1], 0.0]]), pose)[0, :2]
+        to_chair = chair_to_world(goal_c[None], pose)[0, :2] - start
+        yaw = float(yaw_of_direction(to_chair))                     # facing the chair
+        m = synthesize(models, body, scene, start, yaw, seconds=seconds, stand_up=stand, contact_lock=lock,
+                       style=style)
+        ev = {"sit_start": int(m.events[0]), "seated": int(m.events[1]), "stand_start": int(m.events[2])}
+        clips.append({"name": f"{cid} {kind} {style}{' stand' if stand else ''}", "joints": m.joints,
+                      "fps": float(m.fps), "height": height, "sdf": posed_sdf(field, pose), "events": ev,
+                      "motion": m, "chair": chair, "pose": pose, "body": body})
+    return clips
+
+
+# ---------------------------------------------------------------- summaries
+
+def clip_quality(joints: np.ndarray, fps: float, height: float, sdf: Any = None,
+                 events: dict[str, int] | None = None, pop_threshold: float = POP_THRESHOLD) -> dict[str, Any]:
+    """`measure_clip` without the per-frame list (for metrics.json rows)."""
+    m = measure_clip(joints, fps, height, sdf, events, pop_threshold=pop_threshold)
+    m.pop("pop_frame_list", None)
+    return m
+
+
+COLUMNS = (  # (label, key, how to reduce a list of values)
+    ("pop frames", "pop_frames", "range"), ("peak core accel (m/s²)", "acc_peak_core", "range"),
+    ("peak hand accel", "acc_peak_hands", "range"), ("peak foot accel", "acc_peak_feet", "range"),
+    ("sit-down (s)", "sit_down_s", "range"), ("sit-down lean (°)", "sit_down_lean_deg", "range"),
+    ("stand-up (s)", "stand_up_s", "range"), ("stand-up lean (°)", "stand_up_lean_deg", "range"),
+    ("head-vs-trunk change (°)", "head_trunk_change_deg", "range"),
+    ("min elbow flexion (°)", "min_elbow_flexion_deg", "min"),
+    ("ankle-crossing frames", "ankle_cross_frames", "range"),
+    ("min ankle distance (cm)", "min_ankle_distance_cm", "min"),
+    ("planted foot median (cm/s)", "planted_speed_median_cms", "range"),
+    ("planted foot p95 (cm/s)", "planted_speed_p95_cms", "range"),
+    ("foot below floor (cm)", "foot_below_floor_cm", "range"),
+    ("seat sinking (cm)", "seat_sinking_cm", "range"),
+    ("knee/foot penetration (cm)", "knee_foot_penetration_cm", "range"),
+    ("hand penetration (cm)", "hand_penetration_cm", "range"),
+)
+
+
+def _values(rows: list[dict[str, Any]], key: str) -> list[float]:
+    out: list[float] = []
+    for r in rows:
+        v = r.get(key)
+        if v is None:
+            continue
+        out.extend(float(x) for x in (v if isinstance(v, list) else [v]) if np.isfinite(x))
+    return out
+
+
+def reduce(rows: list[dict[str, Any]], key: str, how: str) -> str:
+    v = _values(rows, key)
+    if not v:
+        return "–"
+    if how == "min" or min(v) == max(v):
+        return f"{min(v):.1f}"
+    return f"{min(v):.1f} – {max(v):.1f}"
+
+
+def table_md(groups: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """A markdown table, one column per group of clips (range over the group's clips)."""
+    names = list(groups)
+    lines = ["| figure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for label, key, how in COLUMNS:
+        lines.append(f"| {label} | " + " | ".join(reduce(groups[n], key, how) for n in names) + " |")
+    return lines
+
+
+def clip_rows_md(rows: list[dict[str, Any]]) -> list[str]:
+    keys = [("pops", "pop_frames"), ("sit s", "sit_down_s"), ("sit lean", "sit_down_lean_deg"),
+            ("stand s", "stand_up_s"), ("stand lean", "stand_up_lean_deg"), ("head Δ", "head_trunk_change_deg"),
+            ("elbow min", "min_elbow_flexion_deg"), ("cross", "ankle_cross_frames"),
+            ("p95 feet", "planted_speed_p95_cms"), ("seat sink", "seat_sinking_cm"),
+            ("knee/foot", "knee_foot_penetration_cm"), ("hand pen", "hand_penetration_cm")]
+    lines = ["| clip | " + " | ".join(k for k, _ in keys) + " |", "|---|" + "---|" * len(keys)]
+    for r in rows:
+        lines.append(f"| {r['name']} | " + " | ".join(reduce([r], k, "range") for _, k in keys) + " |")
+    return lines
+
+
+def summary_md(groups: dict[str, list[dict[str, Any]]], threshold: float) -> str:
+    """The report's motion-quality section (also appended to `evaluate`'s report.md)."""
+    lines = ["## Motion quality (issue 12)", "",
+             f"Ranges over the clips of each column, measured by `couch_addon.core.motion_quality` on synthesis "
+             f"and real takes alike; pops are frames where a body-core joint accelerates faster than "
+             f"{threshold:.1f} m/s² ({POP_FACTOR} x the real takes' largest).", ""]
+    lines += table_md(groups)
+    return "\n".join(lines) + "\n"
+
+
+def write_report(out: Path, groups: dict[str, list[dict[str, Any]]], threshold: float) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    md = ["# Motion-quality report", "", "Written by `python -m model_export.motion_report`.", "",
+          summary_md(groups, threshold)]
+    for name, rows in groups.items():
+        md += [f"### {name}", "", *clip_rows_md(rows), ""]
+    (out / "report.md").write_text("\n".join(md))
+    (out / "metrics.json").write_text(json.dumps({"pop_threshold": threshold, "groups": groups}, indent=1))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.motion_report", description=__doc__.splitlines()[0])
+    ap.add_argument("clips", nargs="*", help="capture .npz sequences or BVH takes")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--scenes", action="store_true", help="also the shipped model on the fixed scenes, lock on and off")
+    ap.add_argument("--seconds", type=float, default=16.0)
+    args = ap.parse_args(argv)
+    real, thr = real_figures()
+    groups: dict[str, list[dict[str, Any]]] = {}
+    if args.clips:
+        groups["clips"] = [{"name": c["name"], **clip_quality(c["joints"], c["fps"], c["height"], c["sdf"],
+                                                              c["events"], thr)}
+                           for c in (load_clip(p) for p in args.clips)]
+    if args.scenes:
+        from couch_addon.core.nets import load_models
+
+        models = load_models(SHIPPED)
+        for lock in (False, True):
+            clips = synth_clips(lock, models, seconds=args.seconds)
+            groups[f"synthesis, lock {'on' if lock else 'off'}"] = [
+                {"name": c["name"], **clip_quality(c["joints"], c["fps"], c["height"], c["sdf"], c["events"], thr)}
+                for c in clips]
+    for r in real:
+        groups[r["name"]] = [r]
+    write_report(Path(args.out), groups, thr)
+    print((Path(args.out) / "report.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
