@@ -4,10 +4,14 @@ networks, on by default for artists).
 
 A hand is in contact by its local phase (ControlNet's, 1 = on the contact), by the palm already
 being near the contact, or by the body being seated: the weight is the largest of the three,
-smoothed over a few frames so the lock eases in and out. The arm is solved with the same
-two-bone IK as the capture synthesis (shoulder -> elbow -> wrist, the elbow kept in the arm's
-current bending plane), the hand keeps its world orientation, and only the arm's two bones turn
-(by the smallest rotation), so everything else in the pose is untouched.
+released where the pose brings the palm to the face (a seated style), and eased in and out over
+BLEND_FRAMES or more so no pin pops. The palm goes to the contact lifted a palm radius off the
+surface. The arm is solved with the same two-bone IK as the capture synthesis (shoulder -> elbow
+-> wrist, the elbow kept in the arm's current bending plane) but never straighter than
+MIN_ELBOW_FLEXION; the hand keeps its world orientation. A contact beyond that reach is shared
+(issue 12) by the collar (<= MAX_COLLAR) and a lean spread over the spine (<= MAX_LEAN, the neck
+turning half of it back); what is left is not reached: a stretched arm and a pitched trunk read
+worse than a hand a few centimetres short.
 """
 
 from __future__ import annotations
@@ -15,7 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from .ik import two_bone_ik
+from .metrics import Sdf
 from .skeleton import (
+    CAPSULES,
     JOINT_INDEX,
     PARENTS,
     Body,
@@ -49,25 +55,45 @@ def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + k + (k @ k) * scale[:, None, None]
 
 
+BLEND_FRAMES = 12             # a pin eases in and out over at least this many frames (0.4 s)
+
+
+def _ease(raw: np.ndarray, frames: int = BLEND_FRAMES) -> np.ndarray:
+    """Widen a (T,) weight so it never changes faster than 1/frames per frame, then smooth it:
+    a dilation by a cone (w[t] = max_k raw[t+k] - |k|/frames) keeps every full-contact frame at 1
+    and turns every step into a ramp that starts before it; Hann smoothing rounds the ramp's ends."""
+    t = len(raw)
+    w = raw.copy()
+    for k in range(1, frames + 1):
+        drop = k / frames
+        w[:-k] = np.maximum(w[:-k], raw[k:] - drop)
+        w[k:] = np.maximum(w[k:], raw[:-k] - drop)
+        if drop >= 1.0 or k >= t:
+            break
+    return np.maximum(_smooth(w, SMOOTH_FRAMES), raw)
+
+
 def contact_weights(joints: np.ndarray, hand_phase: np.ndarray, contacts: np.ndarray,
                     sit_phase: np.ndarray | None = None) -> np.ndarray:
     """(T, 2) how strongly each palm is pinned to its contact (0 for a hand without one).
     `sit_phase` (T,) is the sit-down / stand-up phase (0 standing, 1 seated; 0 while walking): the
     contacts are what the person holds while seated, so a seated hand is pinned even where
-    ControlNet's phase stays low."""
+    ControlNet's phase stays low. A palm the pose brings to the face (a seated style such as
+    chin_on_hand) is released, so the style shows. Every weight eases in and out over
+    BLEND_FRAMES or more, so switching a pin never pops the arm."""
     w = np.zeros((len(joints), 2))
+    head = joints[:, JOINT_INDEX["Head"]]
     for h, arm in enumerate(ARMS):
         if np.isnan(contacts[h]).any():
             continue
-        dist = np.linalg.norm(joints[:, JOINT_INDEX[arm[3]]] - contacts[h], axis=-1)
+        palm = joints[:, JOINT_INDEX[arm[3]]]
+        dist = np.linalg.norm(palm - contacts[h], axis=-1)
         raw = np.maximum(_ramp(hand_phase[:, h], *PHASE_ON), _ramp(-dist, -NEAR_ON[0], -NEAR_ON[1]))
         if sit_phase is not None:
             raw = np.maximum(raw, _ramp(np.asarray(sit_phase, float), *SIT_ON))
-        kernel = np.hanning(SMOOTH_FRAMES + 2)[1:-1]
-        kernel /= kernel.sum()
-        pad = SMOOTH_FRAMES // 2
-        smooth = np.convolve(np.pad(raw, pad, mode="edge"), kernel, mode="valid")
-        w[:, h] = np.maximum(smooth, raw)     # smoothing only widens the ramps: full contact stays exact
+        face = np.linalg.norm(palm - head, axis=-1)
+        raw = raw * (1.0 - _ramp(-face, -FACE_RELEASE[0], -FACE_RELEASE[1]))
+        w[:, h] = _ease(raw)
     return w
 
 
@@ -105,14 +131,17 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
 
 
 def _pin_limb(glob: np.ndarray, joints: np.ndarray, body: Body, chain: tuple[str, str, str, str],
-              end_targets: np.ndarray, on: np.ndarray) -> None:
+              end_targets: np.ndarray, on: np.ndarray, default_pole: np.ndarray, reach: float = 0.9995,
+              soft: float | None = None) -> None:
     """Turn the chain's two bones (in `glob`, in place) so its end joint (palm, ball of the foot)
-    lands on `end_targets` for the frames `on`, the last segment keeping its world orientation."""
+    lands on `end_targets` for the frames `on`, the last segment keeping its world orientation.
+    The bending plane is the limb's current one, leaning on `default_pole` (T, 3) as the limb
+    straightens, so a nearly straight limb does not flip its elbow or knee between frames."""
     s, e, w, p = (JOINT_INDEX[n] for n in chain)
     wrist_target = end_targets - (joints[on, p] - joints[on, w])
-    pole = joints[on, e] - 0.5 * (joints[on, s] + joints[on, w])
+    pole = joints[on, e] - 0.5 * (joints[on, s] + joints[on, w]) + 0.03 * default_pole[on]
     mid, end, _ = two_bone_ik(joints[on, s], wrist_target, body.bone_length(chain[1]), body.bone_length(chain[2]),
-                              pole, reach=0.9995)
+                              pole, reach=reach, soft=soft)
     up = _align(joints[on, e] - joints[on, s], mid - joints[on, s])
     fore_old = (up @ (joints[on, w] - joints[on, e])[..., None])[..., 0]
     fore = _align(fore_old, end - mid)
@@ -120,52 +149,137 @@ def _pin_limb(glob: np.ndarray, joints: np.ndarray, body: Body, chain: tuple[str
     glob[on, s] = up @ glob[on, s]
 
 
-REACH_SHARE = 0.97             # of the arm's length: a wrist target farther away makes the trunk lean
-MAX_LEAN = np.radians(50.0)
-HEAD_KEEP = 1.0                # share of the trunk's lean the neck turns back: the gaze stays where it was
+def _body_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and left ground directions of the hips, per frame."""
+    left = joints[:, JOINT_INDEX["L_Hip"]] - joints[:, JOINT_INDEX["R_Hip"]]
+    left[:, 2] = 0.0
+    left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-9)
+    return np.cross(left, np.array([0.0, 0.0, 1.0])), left
 
 
+# The reach is shared (issue 12): the elbow never straightens past MIN_ELBOW_FLEXION, the collar
+# raises / protracts the shoulder by at most MAX_COLLAR, and the spine leans by at most MAX_LEAN
+# (spread over Spine1-3, the lumbar joint sitting on the pelvis first); a contact beyond all of
+# that is not reached (the palm stops short) rather than breaking the pose.
+MIN_ELBOW_FLEXION = np.radians(15.0)
+REACH_AIM = 0.98               # of the reach at the elbow limit: where the trunk and collar bring the wrist
+MAX_LEAN = np.radians(10.0)
+MAX_COLLAR = np.radians(15.0)
+SPINE_SHARE = (("Spine1", 0.4), ("Spine2", 0.3), ("Spine3", 0.3))
+HEAD_KEEP = 0.5                # share of the trunk's lean the neck turns back (1 cranes the neck)
+TRUNK_SMOOTH = 15              # frames: the lean and collar follow the contacts smoothly (no pops)
+PALM_RADIUS_FRACTION = CAPSULES[-1][2]   # of body height: the palm's half thickness above a surface
+FACE_RELEASE = (0.30, 0.18)    # m palm-head: a hand the pose brings to the face is a style's gesture
 
-def _lean_to_reach(glob: np.ndarray, joints: np.ndarray, body: Body, contacts: np.ndarray,
-                   weights: np.ndarray) -> None:
-    """Bend the trunk at Spine1 (in `glob`, in place) where a pinned contact is beyond the arm's
-    reach from the shoulder: the smallest rotation towards the farthest such contact that brings
-    it within reach, scaled by the contact's weight (a seated person leans to the seat's front
-    corners; the networks often sit upright there)."""
-    pivot_j = JOINT_INDEX["Spine1"]
-    above = [j for j in range(len(PARENTS)) if _descends(j, pivot_j)]
-    head = [JOINT_INDEX["Neck"], JOINT_INDEX["Head"]]
-    angle = np.zeros(len(glob))
-    axis = np.tile([1.0, 0.0, 0.0], (len(glob), 1))
-    worst = np.zeros(len(glob))
+
+def arm_reach(body: Body, arm: tuple[str, str, str, str]) -> float:
+    """Shoulder-to-wrist distance with the elbow at MIN_ELBOW_FLEXION."""
+    u, f = body.bone_length(arm[1]), body.bone_length(arm[2])
+    return float(np.sqrt(u * u + f * f + 2 * u * f * np.cos(MIN_ELBOW_FLEXION)))
+
+
+def palm_targets(contacts: np.ndarray, height: float, sdf: Sdf | None = None) -> np.ndarray:
+    """(2, 3) where the palms are pinned: each contact moved out of the chair by a palm radius
+    along the distance field's gradient (up when no field is given: contacts are on top faces), so
+    a pinned hand rests on the surface instead of inside it."""
+    c = np.asarray(contacts, float).copy()
+    r = PALM_RADIUS_FRACTION * height
+    ok = ~np.isnan(c).any(-1)
+    if not ok.any():
+        return c
+    if sdf is None:
+        c[ok, 2] += r
+        return c
+    p = c[ok]
+    for _ in range(3):
+        e = 1e-3
+        grad = np.stack([(sdf(p + e * np.eye(3)[k]) - sdf(p - e * np.eye(3)[k])) / (2 * e) for k in range(3)], -1)
+        grad /= np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-9)
+        p = p + np.maximum(r - sdf(p), 0.0)[:, None] * grad
+    c[ok] = p
+    return c
+
+
+def _smooth(x: np.ndarray, frames: int) -> np.ndarray:
+    """Hann smoothing along axis 0 (edge padded)."""
+    if frames < 3 or len(x) < 2:
+        return x
+    k = np.hanning(frames + 2)[1:-1]
+    k /= k.sum()
+    pad = frames // 2
+    xp = np.pad(x, [(pad, pad)] + [(0, 0)] * (x.ndim - 1), mode="edge")
+    return np.stack([np.convolve(xp[:, i], k, mode="valid") for i in range(x.shape[1])], 1) if x.ndim == 2 else \
+        np.convolve(xp, k, mode="valid")
+
+
+def _rotate_subtree(glob: np.ndarray, root: int, rot: np.ndarray) -> None:
+    """Turn joint `root` and everything below it by world rotations rot (T, 3, 3), in place."""
+    below = [j for j in range(len(PARENTS)) if _descends(j, root)]
+    glob[:, below] = rot[:, None] @ glob[:, below]
+
+
+def _needed_angle(pivot: np.ndarray, point: np.ndarray, target: np.ndarray, reach: float,
+                  cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest rotation (angle <= cap, axis) about `pivot` that brings `point` within `reach`
+    of `target` (or as close as the cap allows), per frame."""
+    a, t = point - pivot, target - pivot
+    ax = np.cross(a, t)
+    ax /= np.maximum(np.linalg.norm(ax, axis=-1, keepdims=True), 1e-12)
+    lo, hi = np.zeros(len(a)), np.full(len(a), cap)
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        moved = (axis_angle_to_matrix(ax * mid[:, None]) @ a[..., None])[..., 0]
+        ok = np.linalg.norm(moved - t, axis=-1) <= reach
+        hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
+    far = np.linalg.norm(a - t, axis=-1) > reach
+    return np.where(far, hi, 0.0), ax
+
+
+def _share_reach(glob: np.ndarray, joints: np.ndarray, body: Body, targets: np.ndarray,
+                 weights: np.ndarray) -> np.ndarray:
+    """Lean the spine and raise the collars (in `glob`, in place) where a pinned palm target is
+    beyond the arm's reach at its elbow limit; returns the (T,) lean angle. The lean is the blend
+    of both hands' needs weighted by need (no switching between hands), smoothed over time."""
+    pivot = joints[:, JOINT_INDEX["Spine1"]]
+    rotvec = np.zeros((len(glob), 3))
+    total = np.zeros(len(glob))
     for h, arm in enumerate(ARMS):
-        if np.isnan(contacts[h]).any():
+        if np.isnan(targets[h]).any():
             continue
-        reach = REACH_SHARE * (body.bone_length(arm[1]) + body.bone_length(arm[2]))
-        sh = joints[:, JOINT_INDEX[arm[0]]] - joints[:, pivot_j]
-        hand = joints[:, JOINT_INDEX[arm[3]]] - joints[:, JOINT_INDEX[arm[2]]]   # moves with the trunk, ~rigid
-        tgt = contacts[h] - hand - joints[:, pivot_j]                            # where the wrist must go
-        deficit = np.linalg.norm(sh - tgt, axis=-1) - reach
-        ax = np.cross(sh, tgt)
-        ax /= np.maximum(np.linalg.norm(ax, axis=-1, keepdims=True), 1e-12)
-        lo = np.zeros(len(glob))
-        hi = np.full(len(glob), MAX_LEAN)
-        for _ in range(24):          # the smallest angle that brings the shoulder within reach
-            mid = 0.5 * (lo + hi)
-            moved = (axis_angle_to_matrix(ax * mid[:, None]) @ sh[..., None])[..., 0]
-            ok = np.linalg.norm(moved - tgt, axis=-1) <= reach
-            hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
-        need = np.where(deficit > 0, hi, 0.0) * weights[:, h]
-        take = (deficit > worst) & (need > 0)
-        angle, axis = np.where(take, need, angle), np.where(take[:, None], ax, axis)
-        worst = np.where(take, deficit, worst)
-    on = angle > 1e-6
-    if on.any():
-        rot = axis_angle_to_matrix(axis[on] * angle[on, None])
-        glob[np.ix_(on, above)] = rot[:, None] @ glob[np.ix_(on, above)]
-        # The neck turns the lean back, so the head keeps looking ahead rather than down.
-        back = axis_angle_to_matrix(axis[on] * (-HEAD_KEEP * angle[on])[:, None])
-        glob[np.ix_(on, head)] = back[:, None] @ glob[np.ix_(on, head)]
+        hand = joints[:, JOINT_INDEX[arm[3]]] - joints[:, JOINT_INDEX[arm[2]]]
+        wrist_t = targets[h] - hand
+        need, ax = _needed_angle(pivot, joints[:, JOINT_INDEX[arm[0]]], wrist_t, REACH_AIM * arm_reach(body, arm),
+                                 MAX_LEAN)
+        need = need * weights[:, h]
+        rotvec += need[:, None] * need[:, None] * ax
+        total += need
+    rotvec = _smooth(rotvec / np.maximum(total, 1e-9)[:, None], TRUNK_SMOOTH)
+    angle = np.linalg.norm(rotvec, axis=-1)
+    rotvec *= (np.minimum(angle, MAX_LEAN) / np.maximum(angle, 1e-12))[:, None]
+    if angle.max() > 1e-6:
+        done = 0.0
+        for name, share in SPINE_SHARE:     # rotations at Spine1, 2, 3 compose to the full lean
+            _rotate_subtree(glob, JOINT_INDEX[name], axis_angle_to_matrix(rotvec * share))
+            done += share
+        head = JOINT_INDEX["Neck"]
+        _rotate_subtree(glob, head, axis_angle_to_matrix(-HEAD_KEEP * done * rotvec))
+    return np.minimum(angle, MAX_LEAN)
+
+
+def _raise_collars(glob: np.ndarray, joints: np.ndarray, body: Body, targets: np.ndarray,
+                   weights: np.ndarray) -> None:
+    """Turn each collar (at most MAX_COLLAR) so a shoulder out of reach of its wrist target moves
+    towards it, smoothed over time (in `glob`, in place)."""
+    for h, arm in enumerate(ARMS):
+        if np.isnan(targets[h]).any() or not (weights[:, h] > 1e-4).any():
+            continue
+        collar = JOINT_INDEX[arm[0].replace("Shoulder", "Collar")]
+        hand = joints[:, JOINT_INDEX[arm[3]]] - joints[:, JOINT_INDEX[arm[2]]]
+        need, ax = _needed_angle(joints[:, collar], joints[:, JOINT_INDEX[arm[0]]], targets[h] - hand,
+                                 REACH_AIM * arm_reach(body, arm), MAX_COLLAR)
+        rotvec = _smooth(need[:, None] * weights[:, h, None] * ax, TRUNK_SMOOTH)
+        if np.abs(rotvec).max() > 1e-9:
+            _rotate_subtree(glob, collar, axis_angle_to_matrix(rotvec))
 
 
 def _descends(j: int, ancestor: int) -> bool:
@@ -177,28 +291,59 @@ def _descends(j: int, ancestor: int) -> bool:
 
 
 def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contacts: np.ndarray,
-                  weights: np.ndarray, foot_contact: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  weights: np.ndarray, foot_contact: np.ndarray | None = None, sdf: Sdf | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Pin the palms (and, with `foot_contact` (T, 2), the feet): returns new local rotations
     (T, 24, 3, 3) and world joints (T, 24, 3). `weights` (T, 2) from `contact_weights`; the palm
-    goes `weight` of the way to its contact; a foot in contact stays where it landed."""
+    goes `weight` of the way to its target (`palm_targets`: the contact lifted off the surface by
+    a palm radius, along `sdf`'s gradient when a world distance function is given); the reach is
+    shared by collar, spine and elbow within their limits; a foot in contact stays where it landed
+    (pushed out of the chair when `sdf` says it landed inside)."""
     glob, joints = forward_kinematics(local_rot, pelvis, body.offsets)
     glob = glob.copy()
-    for _ in range(3 if (weights > 1e-4).any() else 0):   # the farther hand first, then the other
-        _lean_to_reach(glob, joints, body, contacts, weights)
+    targets = palm_targets(contacts, body.height, sdf)
+    if (weights > 1e-4).any():
+        _share_reach(glob, joints, body, targets, weights)
         glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
         glob = glob.copy()
+        _raise_collars(glob, joints, body, targets, weights)
+        glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+        glob = glob.copy()
+    fwd, left = _body_frame(joints)
     for h, arm in enumerate(ARMS):
         on = weights[:, h] > 1e-4
         if on.any():
             palm = joints[on, JOINT_INDEX[arm[3]]]
-            _pin_limb(glob, joints, body, arm, palm + weights[on, h, None] * (contacts[h] - palm), on)
+            out = left * (1.0 if h == 0 else -1.0)
+            pole = np.array([0.0, 0.0, -1.0]) + 0.5 * out - 0.3 * fwd     # elbows down, out and back
+            reach = arm_reach(body, arm) / (body.bone_length(arm[1]) + body.bone_length(arm[2]))
+            _pin_limb(glob, joints, body, arm, palm + weights[on, h, None] * (targets[h] - palm), on, pole,
+                      reach=reach, soft=REACH_AIM * reach)
     if foot_contact is not None:
-        targets, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        targets_f, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        if sdf is not None:
+            targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
         for f, leg in enumerate(LEGS):
             on = fw[:, f] > 1e-4
             if on.any():
                 ball = joints[on, JOINT_INDEX[leg[3]]]
-                _pin_limb(glob, joints, body, leg, ball + fw[on, f, None] * (targets[on, f] - ball), on)
+                _pin_limb(glob, joints, body, leg, ball + fw[on, f, None] * (targets_f[on, f] - ball), on, fwd)
     local = global_to_local(glob)
     _, new_joints = forward_kinematics(local, pelvis, body.offsets)
     return local, new_joints
+
+
+def _out_of_chair(points: np.ndarray, sdf: Sdf, radius: float) -> np.ndarray:
+    """Points (..., 3) moved horizontally out of the chair until `radius` clear (floor targets)."""
+    p = points.reshape(-1, 3).copy()
+    for _ in range(3):
+        d = sdf(p)
+        bad = d < radius
+        if not bad.any():
+            break
+        e = 1e-3
+        q = p[bad]
+        g = np.stack([(sdf(q + e * np.eye(3)[k]) - sdf(q - e * np.eye(3)[k])) / (2 * e) for k in range(2)], -1)
+        g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
+        p[bad, :2] += (radius - d[bad])[:, None] * g
+    return p.reshape(points.shape)
