@@ -39,6 +39,7 @@ from couch_addon.core.procedural_chairs import _finish, build_chair, chair_by_id
 from couch_addon.core.rollout import make_scene, rollout, sample_contacts, sit_phase
 from couch_addon.core.sensors import MeshField
 from couch_addon.core.skeleton import Body, forward_kinematics, quat_to_matrix, yaw_of_direction
+from model_export import motion_report  # issue 12: the motion-quality figures, in their own module
 from model_export.capture_format import events, load_sequence, read_index
 from model_export.capture_report import chair_sdfs
 
@@ -126,6 +127,7 @@ def run_model(models: Models, test: list[dict[str, Any]], fields: dict[str, Mesh
         out = rollout(models, body, scene, sc["start"], sc["yaw"], frames)
         j = out["joints"]
         rows.append(motion_figures(j, body, chair, np.zeros(4), sc["goal"], sc["contacts"], out["hand_phase"]))
+        rows[-1]["quality"] = motion_report.scene_quality(j, body, chair, out["events"])
         sit0 = int(out["events"][0])
         v = j_vectors(j, np.concatenate([out["glob_rot"], out["glob_rot"][:, [20, 21]]], 1), out["root"], out["yaw"])
         jv["approach"].append(v[:sit0])
@@ -134,6 +136,7 @@ def run_model(models: Models, test: list[dict[str, Any]], fields: dict[str, Mesh
             w = contact_weights(j, out["hand_phase"], sc["contacts"], sit_phase(out))
             _, lj = lock_contacts(out["local_rot"], j[:, 0], body, sc["contacts"], w, out["labels"][:, 3:5] > 0.5)
             locked.append(metrics.contact_distances(lj, sc["contacts"]) * 100)
+            rows[-1]["quality_locked"] = motion_report.scene_quality(lj, body, chair, out["events"])
         if (k + 1) % 10 == 0:
             print(f"  {label}: {k + 1}/{len(test)} sequences, {(k + 1) * frames / (time.time() - t0):.0f} frames/s",
                   flush=True)
@@ -266,6 +269,7 @@ def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: 
                   "baseline_foot_skate_cms": _mean(base["rows"], "skate")})
         curves["baseline (NSM+Control)"] = np.concatenate([r["contact"] for r in base["rows"]])
     m.update(contactnet_figures(load_models(model_path), seqs, contactnet_chairs, seed))
+    m["motion_quality"] = motion_report.evaluate_section(ours["rows"])
     m["seconds"] = round(time.time() - t0, 1)
     (out / "metrics.json").write_text(json.dumps(m, indent=1))
     ap_curve_png(curves, out / "ap_curve.png")
@@ -314,6 +318,8 @@ def report_md(m: dict[str, Any]) -> str:
         f"ground-truth contact pair: {m['contactnet_min_dist_cm']:.1f} cm per hand.", "",
         "Definitions: see the docstring of `model_export/evaluate.py`.", "",
     ]
+    if "motion_quality" in m:
+        lines.append(motion_report.evaluate_md(m["motion_quality"]))
     return "\n".join(lines)
 
 

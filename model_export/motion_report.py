@@ -90,15 +90,21 @@ def reference_clips() -> list[dict[str, Any]]:
     return out
 
 
+_REAL: dict[float, tuple[list[dict[str, Any]], float]] = {}
+
+
 def real_figures(pop_factor: float = POP_FACTOR) -> tuple[list[dict[str, Any]], float]:
     """Figures of the real takes and the pop threshold they give (pop_factor x their largest
-    body-core acceleration; POP_THRESHOLD when no take is available)."""
+    body-core acceleration; POP_THRESHOLD when no take is available). Measured once per process."""
+    if pop_factor in _REAL:
+        return _REAL[pop_factor]
     refs = reference_clips()
     rows = [{"name": c["name"], **measure_clip(c["joints"], c["fps"], c["height"])} for c in refs]
     thr = pop_factor * max(r["acc_peak_core"] for r in rows) if rows else POP_THRESHOLD
     for r in rows:
         r["pop_threshold"] = thr
         r["pop_frames"] = 0 if r["acc_peak_core"] <= thr else r["pop_frames"]
+    _REAL[pop_factor] = rows, thr
     return rows, thr
 
 
@@ -248,6 +254,38 @@ def summary_md(groups: dict[str, list[dict[str, Any]]], threshold: float) -> str
              f"{threshold:.1f} m/s² ({POP_FACTOR} x the real takes' largest).", ""]
     lines += table_md(groups)
     return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------- the hook `evaluate` calls
+
+def scene_quality(joints: np.ndarray, body: Any, chair: Any, events: np.ndarray, pose: np.ndarray | None = None,
+                  ) -> dict[str, Any]:
+    """One evaluation clip's figures: a rollout's joints on a procedural chair at `pose` (default:
+    the origin), its events (sit_start, seated, stand_start, stood), pops against the real takes."""
+    from model_export.capture_report import chair_sdfs
+
+    sdf = chair_sdfs(chair, np.zeros(4) if pose is None else pose)[0]
+    ev = {"sit_start": int(events[0]), "seated": int(events[1]), "stand_start": int(events[2])}
+    return clip_quality(joints, 30.0, body.height, sdf, ev, real_figures()[1])
+
+
+def evaluate_section(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """For metrics.json: per group (raw, lock, real takes) each figure's [min, max] over clips."""
+    real, thr = real_figures()
+    groups = {"ours (raw)": [r["quality"] for r in rows if "quality" in r],
+              "ours + lock": [r["quality_locked"] for r in rows if "quality_locked" in r]}
+    groups.update({r["name"]: [r] for r in real})
+    out: dict[str, Any] = {"pop_threshold": thr, "groups": {}}
+    for name, clips in groups.items():
+        out["groups"][name] = {key: ([min(v), max(v)] if (v := _values(clips, key)) else None)
+                               for _, key, _ in COLUMNS}
+    return out
+
+
+def evaluate_md(section: dict[str, Any]) -> str:
+    """evaluate's report.md section from `evaluate_section`'s dict."""
+    groups = {name: [{k: v for k, v in figs.items() if v is not None}] for name, figs in section["groups"].items()}
+    return summary_md(groups, section["pop_threshold"])
 
 
 def write_report(out: Path, groups: dict[str, list[dict[str, Any]]], threshold: float) -> None:

@@ -115,6 +115,19 @@ def unwrap_to(angle: float, reference: float) -> float:
     return reference + (angle - reference + np.pi) % (2 * np.pi) - np.pi
 
 
+TURN_TIE = 0.01   # rad: turns within this of a half turn go counter-clockwise
+
+
+def turn_to(angle: float, reference: float, tie: float = TURN_TIE) -> float:
+    """`angle` unwrapped next to `reference` the shorter way round; a turn within `tie` of a half
+    turn, where neither way is shorter, always goes counter-clockwise (+), so a start exactly in
+    front of the seat does not flip between +180 and -180 degrees on rounding noise."""
+    delta = (angle - reference + np.pi) % (2 * np.pi) - np.pi
+    if abs(delta) > np.pi - tie:
+        delta = abs(delta)
+    return reference + delta
+
+
 def walk_track(path: np.ndarray, speed: float, start_yaw: float | None, end_xy: np.ndarray | None,
                end_yaw: float | None, idle_before: float, turn_time: float = 0.0,
                accel: float = 1.1, arrive_speed: float = 0.35) -> RootTrack:
@@ -148,7 +161,7 @@ def walk_track(path: np.ndarray, speed: float, start_yaw: float | None, end_xy: 
     n_idle = int(round(idle_before * FPS))
     if start_yaw is None:
         start_yaw = float(walk_yaw[0])
-    start_yaw = unwrap_to(start_yaw, float(walk_yaw[0]))
+    start_yaw = turn_to(start_yaw, float(walk_yaw[0]))
     # Turn from the standing heading onto the path over the first 0.6 s of walking.
     blend = np.clip(np.arange(len(walk_yaw)) / (0.6 * FPS), 0, 1)
     blend = blend * blend * (3 - 2 * blend)
@@ -163,7 +176,7 @@ def walk_track(path: np.ndarray, speed: float, start_yaw: float | None, end_xy: 
         m0 = facing_direction(walk_yaw[-1]) * v_end * turn_time
         h00, h10, h01 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2
         xy.append(h00[:, None] * p0 + h10[:, None] * m0 + h01[:, None] * p1)
-        y1 = unwrap_to(end_yaw, float(walk_yaw[-1]))
+        y1 = turn_to(end_yaw, float(walk_yaw[-1]))
         w = u * u * (3 - 2 * u)
         yaw.append(walk_yaw[-1] + (y1 - walk_yaw[-1]) * w)
     xy_all, yaw_all = np.concatenate(xy), np.concatenate(yaw)

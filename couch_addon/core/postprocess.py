@@ -59,17 +59,17 @@ BLEND_FRAMES = 12             # a pin eases in and out over at least this many f
 
 
 def _ease(raw: np.ndarray, frames: int = BLEND_FRAMES) -> np.ndarray:
-    """Widen a (T,) weight so it never changes faster than 1/frames per frame, then smooth it:
-    a dilation by a cone (w[t] = max_k raw[t+k] - |k|/frames) keeps every full-contact frame at 1
-    and turns every step into a ramp that starts before it; Hann smoothing rounds the ramp's ends."""
-    t = len(raw)
+    """Widen a (T,) weight so it never changes faster than 1/frames per frame: a dilation by a
+    flat-topped cone (w[t] = max_k raw[t+k] - max(0, |k| - pad)/frames) turns every step into a
+    ramp that starts before it, then Hann smoothing over 2 pad + 1 frames rounds the ramp's ends.
+    The flat top is as wide as the smoothing, so every frame of full contact stays exactly 1 and
+    the result is never below `raw`."""
+    pad = SMOOTH_FRAMES // 2
     w = raw.copy()
-    for k in range(1, frames + 1):
-        drop = k / frames
+    for k in range(1, min(len(raw), frames + pad + 1)):
+        drop = max(0, k - pad) / frames
         w[:-k] = np.maximum(w[:-k], raw[k:] - drop)
         w[k:] = np.maximum(w[k:], raw[:-k] - drop)
-        if drop >= 1.0 or k >= t:
-            break
     return np.maximum(_smooth(w, SMOOTH_FRAMES), raw)
 
 
@@ -158,12 +158,13 @@ def _body_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # The reach is shared (issue 12): the elbow never straightens past MIN_ELBOW_FLEXION, the collar
-# raises / protracts the shoulder by at most MAX_COLLAR, and the spine leans by at most MAX_LEAN
-# (spread over Spine1-3, the lumbar joint sitting on the pelvis first); a contact beyond all of
+# raises / protracts the shoulder by at most MAX_COLLAR, and the spine bends by at most MAX_LEAN
+# (spread over Spine1-3, the lumbar joint sitting on the pelvis first; the trunk's pelvis->neck
+# line then leans at most about 9 degrees more, issue 12's limit being 10); a contact beyond all of
 # that is not reached (the palm stops short) rather than breaking the pose.
 MIN_ELBOW_FLEXION = np.radians(15.0)
 REACH_AIM = 0.98               # of the reach at the elbow limit: where the trunk and collar bring the wrist
-MAX_LEAN = np.radians(10.0)
+MAX_LEAN = np.radians(16.0)    # of spine rotation: the pelvis->neck line turns about 9 degrees
 MAX_COLLAR = np.radians(15.0)
 SPINE_SHARE = (("Spine1", 0.4), ("Spine2", 0.3), ("Spine3", 0.3))
 HEAD_KEEP = 0.5                # share of the trunk's lean the neck turns back (1 cranes the neck)
@@ -333,17 +334,21 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     return local, new_joints
 
 
-def _out_of_chair(points: np.ndarray, sdf: Sdf, radius: float) -> np.ndarray:
-    """Points (..., 3) moved horizontally out of the chair until `radius` clear (floor targets)."""
+def _out_of_chair(points: np.ndarray, sdf: Sdf, radius: float, reach: float = 0.6) -> np.ndarray:
+    """Floor targets (..., 3) inside the chair (closer than `radius` to it) moved horizontally by
+    the shortest way out, searched over 24 directions in 1 cm steps up to `reach` (a gradient
+    would point down through a chair base standing on the floor)."""
     p = points.reshape(-1, 3).copy()
-    for _ in range(3):
-        d = sdf(p)
-        bad = d < radius
-        if not bad.any():
-            break
-        e = 1e-3
-        q = p[bad]
-        g = np.stack([(sdf(q + e * np.eye(3)[k]) - sdf(q - e * np.eye(3)[k])) / (2 * e) for k in range(2)], -1)
-        g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
-        p[bad, :2] += (radius - d[bad])[:, None] * g
+    bad = np.flatnonzero(sdf(p) < radius)
+    if len(bad):
+        ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        dirs = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
+        steps = np.arange(1, int(reach / 0.01) + 1) * 0.01
+        cand = p[bad, None, None] + steps[None, None, :, None] * dirs[None, :, None]      # (N, 24, S, 3)
+        free = sdf(cand) >= radius
+        first = np.where(free.any(-1), free.argmax(-1), len(steps))                     # (N, 24)
+        best = first.argmin(-1)
+        ok = first[np.arange(len(bad)), best] < len(steps)
+        moved = cand[np.arange(len(bad)), best, np.minimum(first[np.arange(len(bad)), best], len(steps) - 1)]
+        p[bad[ok]] = moved[ok]
     return p.reshape(points.shape)

@@ -39,7 +39,11 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
                 "penetration_cm", "gt_penetration_cm", "foot_skate_cms", "gt_foot_skate_cms", "sequences"):
         assert key in saved, key
     assert saved["sequences"] == 3 and saved["baseline_contact_distance_cm"] is None
-    assert m["contact_distance_cm_locked"] < 1.0 <= m["contact_distance_cm"]
+    # Locked palms rest a palm radius (2.2-2.7 cm for these bodies) above their contacts.
+    assert m["contact_distance_cm_locked"] < 3.5 and m["contact_distance_cm_locked"] < m["contact_distance_cm"]
+    quality = m["motion_quality"]["groups"]
+    assert quality["ours + lock"]["min_elbow_flexion_deg"][0] >= 10.0
+    assert "Motion quality" in (tmp_path / "report.md").read_text()
     assert 0 <= m["sit_success"] <= 100 and m["gt_sit_success"] == 100.0
     assert m["ap3"] <= m["ap5"] <= m["ap7"] <= m["ap9"]
     assert m["apd_approach"] > 0 and m["gt_apd_sit"] > 0

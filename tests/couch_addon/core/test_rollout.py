@@ -11,6 +11,7 @@ import pytest
 from couch_addon.core import features as F
 from couch_addon.core.metrics import bone_length_spread, contact_distances
 from couch_addon.core.nets import load_models
+from couch_addon.core.postprocess import palm_targets
 from couch_addon.core.procedural_chairs import catalogue, chair_to_world, world_to_chair
 from couch_addon.core.rollout import make_scene, plan_track, rollout, sample_contacts, synthesize
 from couch_addon.core.sensors import MeshField
@@ -99,7 +100,9 @@ def test_contact_lock_pins_palms_and_feet(models, chair_scene) -> None:
     locked = synthesize(models, body, scene, start, float(yaw_of_direction(goal[:2] - start)), **kw)
     assert calls[-1] == 1.0 and len(calls) >= 12
     assert raw.frames == locked.frames == 360
-    d_raw, d_lock = contact_distances(raw.joints, both[0]), contact_distances(locked.joints, both[0])
+    # The palms rest on the contacts: a palm radius off the surface (palm_targets), within 1 cm.
+    target = palm_targets(both[0], body.height)
+    d_raw, d_lock = contact_distances(raw.joints, target), contact_distances(locked.joints, target)
     assert np.all(d_lock < 0.01) and np.all(d_lock <= d_raw + 1e-9)
     assert bone_length_spread(locked.joints) < 1e-6
     # The pelvis is untouched (the lock turns limbs, and the trunk at Spine1 for far contacts).

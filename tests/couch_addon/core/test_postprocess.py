@@ -1,0 +1,103 @@
+"""The contact lock on poses where the answer is known: far contacts are shared by collar, spine and
+elbow within their limits, pins ease in and out, palms rest on surfaces, a style's hand is released."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from couch_addon.core import postprocess as P
+from couch_addon.core.motion_quality import accelerations, elbow_flexion_deg, neck_extension_deg
+from couch_addon.core.rollout import standing_pose
+from couch_addon.core.skeleton import JOINT_INDEX as J
+from couch_addon.core.skeleton import global_to_local, make_body
+
+BODY = make_body(1.75)
+T = 60
+
+
+def standing_clip() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """T frames of the idle standing pose (arms hanging, facing -Y): locals, pelvis, joints."""
+    joints, glob = standing_pose(BODY, np.zeros(2), 0.0)
+    local = np.repeat(global_to_local(glob)[None], T, 0)
+    return local, np.repeat(joints[None, 0], T, 0), np.repeat(joints[None], T, 0)
+
+
+def ramp_weights(hand: int = 0) -> np.ndarray:
+    w = np.zeros((T, 2))
+    w[:, hand] = P._ease((np.arange(T) >= 22).astype(float))       # as contact_weights eases a switch
+    return w
+
+
+def test_a_reachable_contact_is_met_by_the_palm_a_palm_radius_above_it() -> None:
+    local, pelvis, joints = standing_clip()
+    contact = joints[0, J["L_Shoulder"]] + [0.1, -0.35, -0.25]
+    contacts = np.array([contact, [np.nan] * 3])
+    _, out = P.lock_contacts(local, pelvis, BODY, contacts, ramp_weights())
+    target = P.palm_targets(contacts, BODY.height)[0]
+    assert target[2] == pytest.approx(contact[2] + P.PALM_RADIUS_FRACTION * BODY.height)
+    assert np.linalg.norm(out[-1, J["L_Hand"]] - target) < 1e-3
+    assert np.allclose(out[:, :J["Spine1"] + 1], joints[:, :J["Spine1"] + 1])     # pelvis and hips untouched
+    assert np.allclose(out[:, J["R_Hand"]], joints[:, J["R_Hand"]])                # the free hand too
+
+
+def test_a_far_contact_is_shared_within_the_joint_limits() -> None:
+    local, pelvis, joints = standing_clip()
+    contact = joints[0, J["L_Shoulder"]] + [0.05, -0.85, -0.2]    # a good 20 cm beyond the arm
+    contacts = np.array([contact, [np.nan] * 3])
+    _, out = P.lock_contacts(local, pelvis, BODY, contacts, ramp_weights())
+    assert elbow_flexion_deg(out)[:, 0].min() >= np.degrees(P.MIN_ELBOW_FLEXION) - 0.05
+    def trunk(j: np.ndarray) -> np.ndarray:
+        v = j[:, J["Neck"]] - j[:, J["Pelvis"]]
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    extra_lean = np.degrees(np.arccos(np.clip(np.sum(trunk(out) * trunk(joints), -1), -1, 1)))
+    assert 7.0 < extra_lean.max() <= 10.0          # it leans, up to the limit
+    assert out[-1, J["Neck"], 1] < joints[-1, J["Neck"], 1] - 0.05                # forwards, towards it
+    head_turn = np.abs(neck_extension_deg(out) - neck_extension_deg(joints)).max()
+    assert head_turn <= 0.5 * np.degrees(P.MAX_LEAN) + 0.5                      # the neck turns half back
+    before = np.linalg.norm(joints[-1, J["L_Hand"]] - contact)
+    after = np.linalg.norm(out[-1, J["L_Hand"]] - contact)
+    assert after < before - 0.4                                                 # it still reaches far
+    # Everything eases: no joint of the locked clip accelerates harder than a real take's pops.
+    assert accelerations(out, 30.0).max() < 30.0
+
+
+def test_weights_ease_in_and_out_and_keep_full_contact() -> None:
+    joints = standing_clip()[2]
+    phase = np.zeros((T, 2))
+    phase[25:40, 0] = 1.0                                           # ControlNet's phase switches hard
+    contacts = np.array([joints[0, J["L_Hand"]] + [0.0, -0.6, 0.3], [np.nan] * 3])
+    w = P.contact_weights(joints, phase, contacts)
+    assert np.all(w[25:40, 0] == 1.0) and np.all(w[:, 1] == 0.0)
+    assert np.abs(np.diff(w[:, 0])).max() <= 1.0 / P.BLEND_FRAMES + 1e-9
+    assert w[25 - P.BLEND_FRAMES - P.SMOOTH_FRAMES, 0] == 0.0 and w[20, 0] > 0.4    # it starts before
+
+
+def test_a_hand_the_style_brings_to_the_face_is_released() -> None:
+    joints = standing_clip()[2].copy()
+    contacts = np.array([joints[0, J["L_Hand"]] + [0.0, 0.0, 0.05], [np.nan] * 3])
+    sit = np.ones(T)
+    held = P.contact_weights(joints, np.zeros((T, 2)), contacts, sit)
+    assert np.all(held[:, 0] == 1.0)
+    joints[30:, J["L_Hand"]] = joints[30:, J["Head"]] + [0.0, -0.08, -0.1]      # chin on hand
+    w = P.contact_weights(joints, np.zeros((T, 2)), contacts, sit)
+    span = P.BLEND_FRAMES + P.SMOOTH_FRAMES
+    assert np.all(w[30 + span:, 0] == 0.0) and np.all(w[:30 - span, 0] == 1.0)
+
+
+def test_targets_and_feet_are_kept_outside_the_chair() -> None:
+    seat_top = 0.45
+
+    def sdf(p: np.ndarray) -> np.ndarray:          # a block from the floor to the seat, x, y in [-0.2, 0.2]
+        d = np.abs(p - [0.0, 0.0, seat_top / 2]) - [0.2, 0.2, seat_top / 2]
+        return np.linalg.norm(np.maximum(d, 0), axis=-1) + np.minimum(d.max(-1), 0)
+
+    r = P.PALM_RADIUS_FRACTION * BODY.height
+    on_top = P.palm_targets(np.array([[0.05, 0.0, seat_top - 0.03], [0.2, 0.05, 0.3]]), BODY.height, sdf)
+    assert on_top[0] == pytest.approx([0.05, 0.0, seat_top + r], abs=1e-3)    # 3 cm in: out through the top
+    assert sdf(on_top[1:])[0] == pytest.approx(r, abs=1e-3)                    # on the side: out sideways
+    feet = np.array([[[0.15, 0.0, 0.02], [0.5, 0.0, 0.02]]])
+    out = P._out_of_chair(feet, sdf, 0.03)
+    assert 0.03 - 1e-9 <= sdf(out[0, :1])[0] <= 0.041 and out[0, 0, 2] == 0.02   # 1 cm steps
+    assert np.array_equal(out[0, 1], feet[0, 1])
