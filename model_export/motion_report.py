@@ -298,31 +298,91 @@ def write_report(out: Path, groups: dict[str, list[dict[str, Any]]], threshold: 
     (out / "metrics.json").write_text(json.dumps({"pop_threshold": threshold, "groups": groups}, indent=1))
 
 
+def render_transitions(clips: list[dict[str, Any]], out_png: str | Path, n: int = 10) -> Path:
+    """Stick figures (side view in the body's own heading frame at the transition) of each clip's
+    first sit-down and stand-up, `n` frames from 0.3 s before to 0.3 s after, one row each, with
+    the pelvis path and the frame's largest body-core acceleration in the panel title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from couch_addon.core.motion_quality import accelerations, transitions
+    from couch_addon.core.skeleton import JOINT_NAMES, PARENTS
+
+    rows = []
+    for c in clips:
+        tr = transitions(c["joints"][:, 0, 2], c["fps"])
+        for kind in ("sit_down", "stand_up"):
+            if tr[kind]:
+                rows.append((c, kind, tr[kind][0]))
+    fig, axes = plt.subplots(len(rows), n, figsize=(1.3 * n, 2.1 * len(rows)), squeeze=False)
+    for r, (c, kind, (s, e)) in enumerate(rows):
+        j, fps = c["joints"], c["fps"]
+        acc = np.zeros(len(j))
+        acc[1:-1] = accelerations(j, fps)[:, [0, 3, 6, 9, 12, 15, 16, 17]].max(1)
+        a, b = max(0, int(s - 0.3 * fps)), min(len(j) - 1, int(np.ceil(e + 0.3 * fps)))
+        frames = np.unique(np.linspace(a, b, n).round().astype(int))
+        left = j[a, 1] - j[a, 2]
+        fwd = np.array([left[1], -left[0]]) / max(np.linalg.norm(left[:2]), 1e-9)   # the hips' forward at the start
+        for k, ax in enumerate(axes[r]):
+            ax.set_axis_off()
+            if k >= len(frames):
+                continue
+            f = frames[k]
+            x = (j[f, :, :2] - j[a, 0, :2]) @ fwd
+            z = j[f, :, 2]
+            for q in range(1, len(JOINT_NAMES)):
+                col = "tab:blue" if JOINT_NAMES[q].startswith("L_") else "tab:red" if JOINT_NAMES[q].startswith(
+                    "R_") else "k"
+                ax.plot([x[PARENTS[q]], x[q]], [z[PARENTS[q]], z[q]], color=col, lw=1.2)
+            ax.axhline(0.0, color="0.6", lw=0.8)
+            ax.set_xlim(-0.7, 0.7)
+            ax.set_ylim(-0.05, 1.9)
+            ax.set_aspect("equal")
+            ax.set_title(f"f{f} {acc[f]:.0f} m/s²", fontsize=7, color="red" if acc[f] > POP_THRESHOLD else "k")
+        axes[r, 0].text(-0.2, 0.5, f"{c['name']}\n{kind} {(e - s) / fps:.2f} s", transform=axes[r, 0].transAxes,
+                        fontsize=7, ha="right", va="center")
+    fig.tight_layout()
+    out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model_export.motion_report", description=__doc__.splitlines()[0])
     ap.add_argument("clips", nargs="*", help="capture .npz sequences or BVH takes")
     ap.add_argument("--out", required=True)
     ap.add_argument("--scenes", action="store_true", help="also the shipped model on the fixed scenes, lock on and off")
     ap.add_argument("--seconds", type=float, default=16.0)
+    ap.add_argument("--render", action="store_true", help="also transitions.png: stick figures beside the real takes")
     args = ap.parse_args(argv)
     real, thr = real_figures()
     groups: dict[str, list[dict[str, Any]]] = {}
+    to_draw: list[dict[str, Any]] = []
     if args.clips:
+        loaded = [load_clip(p) for p in args.clips]
+        to_draw += loaded
         groups["clips"] = [{"name": c["name"], **clip_quality(c["joints"], c["fps"], c["height"], c["sdf"],
-                                                              c["events"], thr)}
-                           for c in (load_clip(p) for p in args.clips)]
+                                                              c["events"], thr)} for c in loaded]
     if args.scenes:
         from couch_addon.core.nets import load_models
 
         models = load_models(SHIPPED)
         for lock in (False, True):
             clips = synth_clips(lock, models, seconds=args.seconds)
+            if lock:
+                to_draw += [c for c in clips if "stand" in c["name"]][:3]
             groups[f"synthesis, lock {'on' if lock else 'off'}"] = [
                 {"name": c["name"], **clip_quality(c["joints"], c["fps"], c["height"], c["sdf"], c["events"], thr)}
                 for c in clips]
     for r in real:
         groups[r["name"]] = [r]
     write_report(Path(args.out), groups, thr)
+    if args.render and to_draw:
+        render_transitions(to_draw + reference_clips(), Path(args.out) / "transitions.png")
     print((Path(args.out) / "report.md").read_text())
     return 0
 

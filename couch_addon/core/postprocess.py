@@ -321,9 +321,14 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
             _pin_limb(glob, joints, body, arm, palm + weights[on, h, None] * (targets[h] - palm), on, pole,
                       reach=reach, soft=REACH_AIM * reach)
     if foot_contact is not None:
+        _pivot_feet(glob, joints, fwd, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+        glob = glob.copy()
         targets_f, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         if sdf is not None:
             targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
+        targets_f = _keep_feet_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        targets_f, fw = _swing_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         for f, leg in enumerate(LEGS):
             on = fw[:, f] > 1e-4
             if on.any():
@@ -332,6 +337,100 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     local = global_to_local(glob)
     _, new_joints = forward_kinematics(local, pelvis, body.offsets)
     return local, new_joints
+
+
+FEET_APART = 0.08              # m: a pinned ball of the foot stays this far on its own side of the other
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
+def _separation(balls: np.ndarray, heel: np.ndarray, left: np.ndarray, f: int, sign: float) -> np.ndarray:
+    """(T,) how far foot f is on its own side of the other one along the hips' left (sign +1 for
+    the left foot), the smaller of the balls' and the ankles' separations."""
+    ankles = balls - heel
+    return np.minimum(sign * np.sum((balls[:, f] - balls[:, 1 - f]) * left, -1),
+                      sign * np.sum((ankles[:, f] - ankles[:, 1 - f]) * left, -1))
+
+
+FEET_SHIFT_MAX = 0.05          # m: a pin is moved at most this far to uncross the feet
+
+
+def _keep_feet_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
+                     foot_z: float) -> np.ndarray:
+    """Foot targets (T, 2, 3) moved sideways so a pinned foot stays on its own side of the other
+    one in the hips' heading frame (turning on the spot, the hips swing over a pinned foot and the
+    feet cross). Each pin moves once, by its worst overlap, for its whole stretch, so the foot
+    still does not slide while planted; an overlap over FEET_SHIFT_MAX is left as it is (moving a
+    long pin further displaces the whole stretch, and releasing it lets the networks' foot slide:
+    measured both ways on the fixed scenes, both worse). Only frames with both feet near the
+    floor count: a raised, crossed leg is a pose."""
+    out = targets.copy()
+    feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
+    heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]     # ankle = ball - heel
+    for _ in range(2):
+        held = np.where((weights > 1e-4)[..., None], out, feet)
+        low = (held[..., 2] < foot_z + SWING_LOW).all(1)
+        for f, sign in ((0, 1.0), (1, -1.0)):
+            sep = np.where(low, _separation(held, heel, left, f, sign), np.inf)
+            for a, b in _runs(weights[:, f] > 1e-4):
+                worst = a + int(np.argmin(sep[a:b]))
+                need = FEET_APART - sep[worst]
+                if 0 < need <= FEET_SHIFT_MAX:
+                    out[a:b, f, :2] += (need * sign * left[worst])[:2]
+    return out
+
+
+MAX_FOOT_YAW = np.radians(35.0)   # a foot on the floor points at most this far from the hips' heading
+
+
+def _pivot_feet(glob: np.ndarray, joints: np.ndarray, fwd: np.ndarray, foot_z: float) -> None:
+    """Turn each foot near the floor about the vertical (in `glob`, in place) so it points within
+    MAX_FOOT_YAW of the hips' heading: in a turn the hips swing round while the networks (and a
+    pinned foot) keep the foot's old heading, the heel ends up beyond the other foot and the
+    ankles cross. Pinned feet then pivot on the ball, as people turn."""
+    for leg in LEGS:
+        a, b = JOINT_INDEX[leg[2]], JOINT_INDEX[leg[3]]
+        d = joints[:, b, :2] - joints[:, a, :2]
+        rel = np.arctan2(fwd[:, 0] * d[:, 1] - fwd[:, 1] * d[:, 0], np.sum(fwd[:, :2] * d, -1))
+        low = _ramp(-(joints[:, b, 2] - foot_z), -SWING_LOW, -0.5 * SWING_LOW)
+        delta = _smooth((np.clip(rel, -MAX_FOOT_YAW, MAX_FOOT_YAW) - rel) * low, SMOOTH_FRAMES)
+        if np.abs(delta).max() > 1e-6:
+            rot = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]) * delta[:, None])
+            glob[:, [a, b]] = rot[:, None] @ glob[:, [a, b]]
+
+
+SWING_LOW = 0.15               # m above the standing foot height: feet this low are both on the floor
+
+
+def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
+                 foot_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where a foot that is not pinned crosses the other one near the floor (the networks' steps
+    in a turn), move it sideways to its own side (a foot in the air may move; a raised, crossed
+    leg is a pose and is left alone). Returns the targets and weights with those frames added."""
+    feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
+    heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
+    held = np.where((weights > 1e-4)[..., None], targets, feet)
+    low = (held[..., 2] < foot_z + SWING_LOW).all(1)
+    out_t, out_w = targets.copy(), weights.copy()
+    for f, sign in ((0, 1.0), (1, -1.0)):
+        sep = _separation(held, heel, left, f, sign)
+        free = weights[:, f] <= 1e-4
+        bad = free & low & (sep < FEET_APART)
+        if not bad.any():
+            continue
+        both_free = free & (weights[:, 1 - f] <= 1e-4)      # both swinging: each moves half the way
+        need = np.where(bad, (FEET_APART - sep) * np.where(both_free, 0.5, 1.0), 0.0)
+        w = _ease(bad.astype(float), FOOT_BLEND)
+        # The shift spreads over the eased frames (largest need nearby), so the foot moves smoothly.
+        need = np.maximum.reduce([np.roll(need, k) for k in range(-FOOT_BLEND - 4, FOOT_BLEND + 5)])
+        swing = feet[:, f] + (need * sign)[:, None] * left
+        use = free & (w > 1e-4)
+        out_t[use, f] = swing[use]
+        out_w[use, f] = w[use]
+    return out_t, out_w
 
 
 def _out_of_chair(points: np.ndarray, sdf: Sdf, radius: float, reach: float = 0.6) -> np.ndarray:

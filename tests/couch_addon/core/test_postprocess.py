@@ -10,7 +10,7 @@ from couch_addon.core import postprocess as P
 from couch_addon.core.motion_quality import accelerations, elbow_flexion_deg, neck_extension_deg
 from couch_addon.core.rollout import standing_pose
 from couch_addon.core.skeleton import JOINT_INDEX as J
-from couch_addon.core.skeleton import global_to_local, make_body
+from couch_addon.core.skeleton import forward_kinematics, global_to_local, make_body, rot_z
 
 BODY = make_body(1.75)
 T = 60
@@ -101,3 +101,50 @@ def test_targets_and_feet_are_kept_outside_the_chair() -> None:
     out = P._out_of_chair(feet, sdf, 0.03)
     assert 0.03 - 1e-9 <= sdf(out[0, :1])[0] <= 0.041 and out[0, 0, 2] == 0.02   # 1 cm steps
     assert np.array_equal(out[0, 1], feet[0, 1])
+
+
+def _sep(j: np.ndarray) -> np.ndarray:
+    """Left ankle's distance on the left of the right ankle (the standing clip faces -Y: left is +X)."""
+    return j[:, J["L_Ankle"], 0] - j[:, J["R_Ankle"], 0]
+
+
+def test_pinned_feet_are_kept_apart_and_a_raised_leg_is_left_alone() -> None:
+    joints = standing_clip()[2].copy()
+    left = np.tile([1.0, 0.0, 0.0], (T, 1))
+    gap = _sep(joints)[0]
+    for name in ("L_Ankle", "L_Foot"):                      # the left foot 4 cm from the right one
+        joints[:, J[name], 0] -= gap - 0.04
+    feet = joints[:, [J["L_Foot"], J["R_Foot"]]].copy()
+    w = np.zeros((T, 2))
+    w[10:40, 0] = 1.0
+    foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    out = P._keep_feet_apart(joints, feet, w, left, foot_z)
+    shift = out[:, 0, 0] - feet[:, 0, 0]
+    assert np.allclose(shift[10:40], P.FEET_APART - 0.04) and np.allclose(shift[40:], 0.0)   # once, whole pin
+    raised = joints.copy()
+    raised[:, [J["R_Ankle"], J["R_Foot"]], 2] += 0.4
+    assert np.allclose(P._keep_feet_apart(raised, raised[:, [J["L_Foot"], J["R_Foot"]]], w, left, foot_z)[:, 0],
+                       raised[:, J["L_Foot"]])
+    # A free (swinging) foot crossing the other is moved to its own side, eased in.
+    crossed = standing_clip()[2].copy()
+    crossed[20:30, [J["L_Ankle"], J["L_Foot"]], 0] -= gap + 0.05           # 5 cm past the right ankle
+    t, fw = P._swing_apart(crossed, crossed[:, [J["L_Foot"], J["R_Foot"]]], np.zeros((T, 2)), left, foot_z)
+    assert np.all(fw[25] == 1.0) and np.all(fw[0] == 0.0)          # both free: each moves half the way
+    heel = crossed[:, [J["L_Foot"], J["R_Foot"]]] - crossed[:, [J["L_Ankle"], J["R_Ankle"]]]
+    assert P._separation(t, heel, left, 0, 1.0)[25] == pytest.approx(P.FEET_APART, abs=1e-9)
+
+
+def test_a_foot_turned_away_from_the_hips_pivots_back() -> None:
+    local, pelvis, joints = standing_clip()
+    glob = forward_kinematics(local, pelvis, BODY.offsets)[0].copy()
+    turn = rot_z(np.radians(80.0))                                         # the left foot points 80 deg out
+    glob[:, [J["L_Ankle"], J["L_Foot"]]] = turn @ glob[:, [J["L_Ankle"], J["L_Foot"]]]
+    glob, joints = forward_kinematics(global_to_local(glob), pelvis, BODY.offsets)
+    fwd = np.tile([0.0, -1.0, 0.0], (T, 1))
+    glob = glob.copy()
+    P._pivot_feet(glob, joints, fwd, BODY.rest_joints[J["L_Foot"], 2])
+    _, after = forward_kinematics(global_to_local(glob), pelvis, BODY.offsets)
+    d = after[:, J["L_Foot"], :2] - after[:, J["L_Ankle"], :2]
+    rel = np.degrees(np.arctan2(-d[:, 0], -d[:, 1]))                      # 0 = along the heading (-Y)
+    assert np.abs(rel).max() <= np.degrees(P.MAX_FOOT_YAW) + 0.5
+    assert np.allclose(after[:, J["R_Foot"]], joints[:, J["R_Foot"]])    # the other foot was within range
