@@ -92,7 +92,11 @@ def contact_weights(joints: np.ndarray, hand_phase: np.ndarray, contacts: np.nda
         if sit_phase is not None:
             raw = np.maximum(raw, _ramp(np.asarray(sit_phase, float), *SIT_ON))
         face = np.linalg.norm(palm - head, axis=-1)
-        raw = raw * (1.0 - _ramp(-face, -FACE_RELEASE[0], -FACE_RELEASE[1]))
+        release = _ramp(-face, -FACE_RELEASE[0], -FACE_RELEASE[1])
+        if sit_phase is not None:
+            seated = np.asarray(sit_phase, float) >= 0.999
+            release = np.maximum(release, seated * _ramp(palm[:, 2] - contacts[h, 2], *LIFT_RELEASE))
+        raw = raw * (1.0 - release)
         w[:, h] = _ease(raw)
     return w
 
@@ -170,7 +174,10 @@ SPINE_SHARE = (("Spine1", 0.4), ("Spine2", 0.3), ("Spine3", 0.3))
 HEAD_KEEP = 0.5                # share of the trunk's lean the neck turns back (1 cranes the neck)
 TRUNK_SMOOTH = 15              # frames: the lean and collar follow the contacts smoothly (no pops)
 PALM_RADIUS_FRACTION = CAPSULES[-1][2]   # of body height: the palm's half thickness above a surface
-FACE_RELEASE = (0.30, 0.18)    # m palm-head: a hand the pose brings to the face is a style's gesture
+# A hand the pose brings to the face, or (seated) far above its contact, is a style's gesture
+# (chin_on_hand puts the palm about 0.3 m from the Head joint and 0.5-0.7 m above a seat contact).
+FACE_RELEASE = (0.45, 0.33)    # m palm-head: released from the first to the second
+LIFT_RELEASE = (0.30, 0.45)    # m palm above its contact while seated
 
 
 def arm_reach(body: Body, arm: tuple[str, str, str, str]) -> float:

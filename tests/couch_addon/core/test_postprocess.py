@@ -148,3 +148,14 @@ def test_a_foot_turned_away_from_the_hips_pivots_back() -> None:
     rel = np.degrees(np.arctan2(-d[:, 0], -d[:, 1]))                      # 0 = along the heading (-Y)
     assert np.abs(rel).max() <= np.degrees(P.MAX_FOOT_YAW) + 0.5
     assert np.allclose(after[:, J["R_Foot"]], joints[:, J["R_Foot"]])    # the other foot was within range
+
+
+def test_a_seated_hand_far_above_its_contact_is_released_but_not_a_standing_one() -> None:
+    joints = standing_clip()[2].copy()
+    contacts = np.array([joints[0, J["L_Hand"]] - [0.0, 0.0, 0.5], [np.nan] * 3])    # 0.5 m below the palm
+    sit = np.zeros(T)
+    sit[30:] = 1.0
+    phase = np.ones((T, 2))                                   # ControlNet says contact all along
+    w = P.contact_weights(joints, phase, contacts, sit)
+    assert np.all(w[:30 - P.BLEND_FRAMES - P.SMOOTH_FRAMES, 0] == 1.0)       # reaching while standing: pinned
+    assert np.all(w[30 + P.BLEND_FRAMES + P.SMOOTH_FRAMES:, 0] == 0.0)       # seated with the hand up: a style
