@@ -103,14 +103,21 @@ def contact_weights(joints: np.ndarray, hand_phase: np.ndarray, contacts: np.nda
 
 LEGS = (("L_Hip", "L_Knee", "L_Ankle", "L_Foot"), ("R_Hip", "R_Knee", "R_Ankle", "R_Foot"))
 FOOT_BLEND = 4                 # frames to ease a foot lock in and out
+REPLANT = 0.12                 # m: a foot the networks move this far from its pin is planted anew there,
+REPLANT_PELVIS_SPEED = 0.3     # m/s: while the body moves this fast (rising, walking; never sitting still)
 
 
 def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -> tuple[np.ndarray, np.ndarray]:
     """Where each foot (ball) is pinned while its contact label is on: where it was when the
-    contact began, on the floor; (T, 2, 3) targets and (T, 2) weights easing in and out."""
+    contact began, on the floor; (T, 2, 3) targets and (T, 2) weights easing in and out. Where the
+    networks move a labelled foot more than REPLANT from its pin (pulling the feet back under the
+    body to stand up), the pin eases out, the foot follows them for 2 FOOT_BLEND frames and is
+    pinned anew: holding it would leave the feet half a metre in front of a standing body. Only
+    while the pelvis moves (REPLANT_PELVIS_SPEED): a still, seated body keeps its feet pinned."""
     t = len(joints)
     targets = np.zeros((t, 2, 3))
     weights = np.zeros((t, 2))
+    pelvis_speed = np.linalg.norm(np.gradient(joints[:, 0], axis=0), axis=-1) * 30.0 if t > 1 else np.zeros(t)
     for f, leg in enumerate(LEGS):
         j = JOINT_INDEX[leg[3]]
         on = np.asarray(foot_contact[:, f], bool)
@@ -119,18 +126,20 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
             if not on[k]:
                 k += 1
                 continue
-            end = k
-            while end < t and on[end]:
-                end += 1
             spot = joints[k, j].copy()
             spot[2] = floor_z
+            end = k
+            while end < t and on[end] and (np.linalg.norm(joints[end, j, :2] - spot[:2]) < REPLANT
+                                           or pelvis_speed[end] < REPLANT_PELVIS_SPEED):
+                end += 1
+            drifted = end < t and on[end]
             lo, hi = max(0, k - FOOT_BLEND), min(t, end + FOOT_BLEND)
             targets[lo:hi, f] = spot
             frames = np.arange(lo, hi)
             ramp = np.minimum(np.clip((frames - lo + 1) / (k - lo + 1), 0, 1),
                               np.clip((hi - frames) / (hi - end + 1), 0, 1))
             weights[lo:hi, f] = np.maximum(weights[lo:hi, f], smoothstep(ramp))
-            k = end
+            k = end + 2 * FOOT_BLEND if drifted else end      # re-plant after a short free stretch
     return targets, weights
 
 
