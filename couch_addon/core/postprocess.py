@@ -139,7 +139,7 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
             ramp = np.minimum(np.clip((frames - lo + 1) / (k - lo + 1), 0, 1),
                               np.clip((hi - frames) / (hi - end + 1), 0, 1))
             weights[lo:hi, f] = np.maximum(weights[lo:hi, f], smoothstep(ramp))
-            k = end + 2 * FOOT_BLEND if drifted else end      # re-plant after a short free stretch
+            k = end + 2 * FOOT_BLEND + 2 if drifted else end  # re-plant after a short free stretch
     return targets, weights
 
 

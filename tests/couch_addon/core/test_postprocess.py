@@ -159,3 +159,20 @@ def test_a_seated_hand_far_above_its_contact_is_released_but_not_a_standing_one(
     w = P.contact_weights(joints, phase, contacts, sit)
     assert np.all(w[:30 - P.BLEND_FRAMES - P.SMOOTH_FRAMES, 0] == 1.0)       # reaching while standing: pinned
     assert np.all(w[30 + P.BLEND_FRAMES + P.SMOOTH_FRAMES:, 0] == 0.0)       # seated with the hand up: a style
+
+
+@pytest.mark.parametrize("pelvis_moves", [True, False])
+def test_a_foot_pulled_back_to_stand_up_is_planted_anew(pelvis_moves: bool) -> None:
+    joints = standing_clip()[2].copy()
+    slide = np.clip((np.arange(T) - 20) / 10, 0, 1) * 0.25          # the left foot slides 25 cm back
+    joints[:, J["L_Foot"], 1] += slide
+    if pelvis_moves:
+        joints[:, 0, 2] += np.arange(T) * 0.02                       # rising at 0.6 m/s
+    contact = np.ones((T, 2), bool)
+    targets, w = P.foot_targets(joints, contact, BODY.rest_joints[J["L_Foot"], 2])
+    first = targets[0, 0, :2]
+    if pelvis_moves:
+        assert np.allclose(targets[-1, 0, :2], joints[-1, J["L_Foot"], :2], atol=0.05)   # planted where it went
+        assert w[:, 0].min() == 0.0                                 # briefly free in between
+    else:
+        assert np.allclose(targets[:, 0, :2], first) and np.all(w[:, 0] == 1.0)          # a still body keeps it
