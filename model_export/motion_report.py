@@ -323,8 +323,9 @@ def render_transitions(clips: list[dict[str, Any]], out_png: str | Path, n: int 
         acc[1:-1] = accelerations(j, fps)[:, [0, 3, 6, 9, 12, 15, 16, 17]].max(1)
         a, b = max(0, int(s - 0.3 * fps)), min(len(j) - 1, int(np.ceil(e + 0.3 * fps)))
         frames = np.unique(np.linspace(a, b, n).round().astype(int))
-        left = j[a, 1] - j[a, 2]
-        fwd = np.array([left[1], -left[0]]) / max(np.linalg.norm(left[:2]), 1e-9)   # the hips' forward at the start
+        seated = int(round(e if kind == "sit_down" else s))
+        left = j[seated, 1] - j[seated, 2]
+        fwd = np.array([left[1], -left[0]]) / max(np.linalg.norm(left[:2]), 1e-9)   # the hips' forward, seated
         for k, ax in enumerate(axes[r]):
             ax.set_axis_off()
             if k >= len(frames):
