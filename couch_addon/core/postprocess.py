@@ -382,13 +382,15 @@ def _keep_feet_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarra
     still does not slide while planted; an overlap over FEET_SHIFT_MAX is left as it is (moving a
     long pin further displaces the whole stretch, and releasing it lets the networks' foot slide:
     measured both ways on the fixed scenes, both worse). Only frames with both feet near the
-    floor count: a raised, crossed leg is a pose."""
+    floor count (a raised, crossed leg is a pose), and only while the body moves (turning, as
+    REPLANT_PELVIS_SPEED): a still, seated pose never moves a pin it shares with the approach."""
     out = targets.copy()
     feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
     heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]     # ankle = ball - heel
+    moving = np.linalg.norm(np.gradient(joints[:, 0], axis=0), axis=-1) * 30.0 > REPLANT_PELVIS_SPEED
     for _ in range(2):
         held = np.where((weights > 1e-4)[..., None], out, feet)
-        low = (held[..., 2] < foot_z + SWING_LOW).all(1)
+        low = (held[..., 2] < foot_z + SWING_LOW).all(1) & moving
         for f, sign in ((0, 1.0), (1, -1.0)):
             sep = np.where(low, _separation(held, heel, left, f, sign), np.inf)
             for a, b in _runs(weights[:, f] > 1e-4):

@@ -118,6 +118,8 @@ def test_pinned_feet_are_kept_apart_and_a_raised_leg_is_left_alone() -> None:
     w = np.zeros((T, 2))
     w[10:40, 0] = 1.0
     foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    assert np.allclose(P._keep_feet_apart(joints, feet, w, left, foot_z), feet)   # a still body: a pose
+    joints[:, 0, 1] -= np.arange(T) * 0.02                                     # the body moves (turning)
     out = P._keep_feet_apart(joints, feet, w, left, foot_z)
     shift = out[:, 0, 0] - feet[:, 0, 0]
     assert np.allclose(shift[10:40], P.FEET_APART - 0.04) and np.allclose(shift[40:], 0.0)   # once, whole pin
