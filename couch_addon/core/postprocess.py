@@ -4,10 +4,14 @@ networks, on by default for artists).
 
 A hand is in contact by its local phase (ControlNet's, 1 = on the contact), by the palm already
 being near the contact, or by the body being seated: the weight is the largest of the three,
-smoothed over a few frames so the lock eases in and out. The arm is solved with the same
-two-bone IK as the capture synthesis (shoulder -> elbow -> wrist, the elbow kept in the arm's
-current bending plane), the hand keeps its world orientation, and only the arm's two bones turn
-(by the smallest rotation), so everything else in the pose is untouched.
+released where the pose brings the palm to the face (a seated style), and eased in and out over
+BLEND_FRAMES or more so no pin pops. The palm goes to the contact lifted a palm radius off the
+surface. The arm is solved with the same two-bone IK as the capture synthesis (shoulder -> elbow
+-> wrist, the elbow kept in the arm's current bending plane) but never straighter than
+MIN_ELBOW_FLEXION; the hand keeps its world orientation. A contact beyond that reach is shared
+(issue 12) by the collar (<= MAX_COLLAR) and a lean spread over the spine (<= MAX_LEAN, the neck
+turning half of it back); what is left is not reached: a stretched arm and a pitched trunk read
+worse than a hand a few centimetres short.
 """
 
 from __future__ import annotations
@@ -15,7 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from .ik import two_bone_ik
+from .metrics import Sdf
 from .skeleton import (
+    CAPSULES,
     JOINT_INDEX,
     PARENTS,
     Body,
@@ -49,38 +55,69 @@ def _align(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + k + (k @ k) * scale[:, None, None]
 
 
+BLEND_FRAMES = 12             # a pin eases in and out over at least this many frames (0.4 s)
+
+
+def _ease(raw: np.ndarray, frames: int = BLEND_FRAMES) -> np.ndarray:
+    """Widen a (T,) weight so it never changes faster than 1/frames per frame: a dilation by a
+    flat-topped cone (w[t] = max_k raw[t+k] - max(0, |k| - pad)/frames) turns every step into a
+    ramp that starts before it, then Hann smoothing over 2 pad + 1 frames rounds the ramp's ends.
+    The flat top is as wide as the smoothing, so every frame of full contact stays exactly 1 and
+    the result is never below `raw`."""
+    pad = SMOOTH_FRAMES // 2
+    w = raw.copy()
+    for k in range(1, min(len(raw), frames + pad + 1)):
+        drop = max(0, k - pad) / frames
+        w[:-k] = np.maximum(w[:-k], raw[k:] - drop)
+        w[k:] = np.maximum(w[k:], raw[:-k] - drop)
+    return np.maximum(_smooth(w, SMOOTH_FRAMES), raw)
+
+
 def contact_weights(joints: np.ndarray, hand_phase: np.ndarray, contacts: np.ndarray,
                     sit_phase: np.ndarray | None = None) -> np.ndarray:
     """(T, 2) how strongly each palm is pinned to its contact (0 for a hand without one).
     `sit_phase` (T,) is the sit-down / stand-up phase (0 standing, 1 seated; 0 while walking): the
     contacts are what the person holds while seated, so a seated hand is pinned even where
-    ControlNet's phase stays low."""
+    ControlNet's phase stays low. A palm the pose brings to the face (a seated style such as
+    chin_on_hand) is released, so the style shows. Every weight eases in and out over
+    BLEND_FRAMES or more, so switching a pin never pops the arm."""
     w = np.zeros((len(joints), 2))
+    head = joints[:, JOINT_INDEX["Head"]]
     for h, arm in enumerate(ARMS):
         if np.isnan(contacts[h]).any():
             continue
-        dist = np.linalg.norm(joints[:, JOINT_INDEX[arm[3]]] - contacts[h], axis=-1)
+        palm = joints[:, JOINT_INDEX[arm[3]]]
+        dist = np.linalg.norm(palm - contacts[h], axis=-1)
         raw = np.maximum(_ramp(hand_phase[:, h], *PHASE_ON), _ramp(-dist, -NEAR_ON[0], -NEAR_ON[1]))
         if sit_phase is not None:
             raw = np.maximum(raw, _ramp(np.asarray(sit_phase, float), *SIT_ON))
-        kernel = np.hanning(SMOOTH_FRAMES + 2)[1:-1]
-        kernel /= kernel.sum()
-        pad = SMOOTH_FRAMES // 2
-        smooth = np.convolve(np.pad(raw, pad, mode="edge"), kernel, mode="valid")
-        w[:, h] = np.maximum(smooth, raw)     # smoothing only widens the ramps: full contact stays exact
+        face = np.linalg.norm(palm - head, axis=-1)
+        release = _ramp(-face, -FACE_RELEASE[0], -FACE_RELEASE[1])
+        if sit_phase is not None:
+            seated = np.asarray(sit_phase, float) >= 0.999
+            release = np.maximum(release, seated * _ramp(palm[:, 2] - contacts[h, 2], *LIFT_RELEASE))
+        raw = raw * (1.0 - release)
+        w[:, h] = _ease(raw)
     return w
 
 
 LEGS = (("L_Hip", "L_Knee", "L_Ankle", "L_Foot"), ("R_Hip", "R_Knee", "R_Ankle", "R_Foot"))
 FOOT_BLEND = 4                 # frames to ease a foot lock in and out
+REPLANT = 0.12                 # m: a foot the networks move this far from its pin is planted anew there,
+REPLANT_PELVIS_SPEED = 0.3     # m/s: while the body moves this fast (rising, walking; never sitting still)
 
 
 def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -> tuple[np.ndarray, np.ndarray]:
     """Where each foot (ball) is pinned while its contact label is on: where it was when the
-    contact began, on the floor; (T, 2, 3) targets and (T, 2) weights easing in and out."""
+    contact began, on the floor; (T, 2, 3) targets and (T, 2) weights easing in and out. Where the
+    networks move a labelled foot more than REPLANT from its pin (pulling the feet back under the
+    body to stand up), the pin eases out, the foot follows them for 2 FOOT_BLEND frames and is
+    pinned anew: holding it would leave the feet half a metre in front of a standing body. Only
+    while the pelvis moves (REPLANT_PELVIS_SPEED): a still, seated body keeps its feet pinned."""
     t = len(joints)
     targets = np.zeros((t, 2, 3))
     weights = np.zeros((t, 2))
+    pelvis_speed = np.linalg.norm(np.gradient(joints[:, 0], axis=0), axis=-1) * 30.0 if t > 1 else np.zeros(t)
     for f, leg in enumerate(LEGS):
         j = JOINT_INDEX[leg[3]]
         on = np.asarray(foot_contact[:, f], bool)
@@ -89,30 +126,35 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
             if not on[k]:
                 k += 1
                 continue
-            end = k
-            while end < t and on[end]:
-                end += 1
             spot = joints[k, j].copy()
             spot[2] = floor_z
+            end = k
+            while end < t and on[end] and (np.linalg.norm(joints[end, j, :2] - spot[:2]) < REPLANT
+                                           or pelvis_speed[end] < REPLANT_PELVIS_SPEED):
+                end += 1
+            drifted = end < t and on[end]
             lo, hi = max(0, k - FOOT_BLEND), min(t, end + FOOT_BLEND)
             targets[lo:hi, f] = spot
             frames = np.arange(lo, hi)
             ramp = np.minimum(np.clip((frames - lo + 1) / (k - lo + 1), 0, 1),
                               np.clip((hi - frames) / (hi - end + 1), 0, 1))
             weights[lo:hi, f] = np.maximum(weights[lo:hi, f], smoothstep(ramp))
-            k = end
+            k = end + 2 * FOOT_BLEND + 2 if drifted else end  # re-plant after a short free stretch
     return targets, weights
 
 
 def _pin_limb(glob: np.ndarray, joints: np.ndarray, body: Body, chain: tuple[str, str, str, str],
-              end_targets: np.ndarray, on: np.ndarray) -> None:
+              end_targets: np.ndarray, on: np.ndarray, default_pole: np.ndarray, reach: float = 0.9995,
+              soft: float | None = None) -> None:
     """Turn the chain's two bones (in `glob`, in place) so its end joint (palm, ball of the foot)
-    lands on `end_targets` for the frames `on`, the last segment keeping its world orientation."""
+    lands on `end_targets` for the frames `on`, the last segment keeping its world orientation.
+    The bending plane is the limb's current one, leaning on `default_pole` (T, 3) as the limb
+    straightens, so a nearly straight limb does not flip its elbow or knee between frames."""
     s, e, w, p = (JOINT_INDEX[n] for n in chain)
     wrist_target = end_targets - (joints[on, p] - joints[on, w])
-    pole = joints[on, e] - 0.5 * (joints[on, s] + joints[on, w])
+    pole = joints[on, e] - 0.5 * (joints[on, s] + joints[on, w]) + 0.03 * default_pole[on]
     mid, end, _ = two_bone_ik(joints[on, s], wrist_target, body.bone_length(chain[1]), body.bone_length(chain[2]),
-                              pole, reach=0.9995)
+                              pole, reach=reach, soft=soft)
     up = _align(joints[on, e] - joints[on, s], mid - joints[on, s])
     fore_old = (up @ (joints[on, w] - joints[on, e])[..., None])[..., 0]
     fore = _align(fore_old, end - mid)
@@ -120,52 +162,141 @@ def _pin_limb(glob: np.ndarray, joints: np.ndarray, body: Body, chain: tuple[str
     glob[on, s] = up @ glob[on, s]
 
 
-REACH_SHARE = 0.97             # of the arm's length: a wrist target farther away makes the trunk lean
-MAX_LEAN = np.radians(50.0)
-HEAD_KEEP = 1.0                # share of the trunk's lean the neck turns back: the gaze stays where it was
+def _body_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and left ground directions of the hips, per frame."""
+    left = joints[:, JOINT_INDEX["L_Hip"]] - joints[:, JOINT_INDEX["R_Hip"]]
+    left[:, 2] = 0.0
+    left /= np.maximum(np.linalg.norm(left, axis=-1, keepdims=True), 1e-9)
+    return np.cross(left, np.array([0.0, 0.0, 1.0])), left
 
 
+# The reach is shared (issue 12): the elbow never straightens past MIN_ELBOW_FLEXION, the collar
+# raises / protracts the shoulder by at most MAX_COLLAR, and the spine bends by at most MAX_LEAN
+# (spread over Spine1-3, the lumbar joint sitting on the pelvis first; the trunk's pelvis->neck
+# line then leans at most about 9 degrees more, issue 12's limit being 10); a contact beyond all of
+# that is not reached (the palm stops short) rather than breaking the pose.
+MIN_ELBOW_FLEXION = np.radians(15.0)
+REACH_AIM = 0.98               # of the reach at the elbow limit: where the trunk and collar bring the wrist
+MAX_LEAN = np.radians(16.0)    # of spine rotation: the pelvis->neck line turns about 9 degrees
+MAX_COLLAR = np.radians(15.0)
+SPINE_SHARE = (("Spine1", 0.4), ("Spine2", 0.3), ("Spine3", 0.3))
+HEAD_KEEP = 0.5                # share of the trunk's lean the neck turns back (1 cranes the neck)
+TRUNK_SMOOTH = 15              # frames: the lean and collar follow the contacts smoothly (no pops)
+PALM_RADIUS_FRACTION = CAPSULES[-1][2]   # of body height: the palm's half thickness above a surface
+# A hand the pose brings to the face, or (seated) far above its contact, is a style's gesture
+# (chin_on_hand puts the palm about 0.3 m from the Head joint and 0.5-0.7 m above a seat contact).
+FACE_RELEASE = (0.45, 0.33)    # m palm-head: released from the first to the second
+LIFT_RELEASE = (0.30, 0.45)    # m palm above its contact while seated
 
-def _lean_to_reach(glob: np.ndarray, joints: np.ndarray, body: Body, contacts: np.ndarray,
-                   weights: np.ndarray) -> None:
-    """Bend the trunk at Spine1 (in `glob`, in place) where a pinned contact is beyond the arm's
-    reach from the shoulder: the smallest rotation towards the farthest such contact that brings
-    it within reach, scaled by the contact's weight (a seated person leans to the seat's front
-    corners; the networks often sit upright there)."""
-    pivot_j = JOINT_INDEX["Spine1"]
-    above = [j for j in range(len(PARENTS)) if _descends(j, pivot_j)]
-    head = [JOINT_INDEX["Neck"], JOINT_INDEX["Head"]]
-    angle = np.zeros(len(glob))
-    axis = np.tile([1.0, 0.0, 0.0], (len(glob), 1))
-    worst = np.zeros(len(glob))
+
+def arm_reach(body: Body, arm: tuple[str, str, str, str]) -> float:
+    """Shoulder-to-wrist distance with the elbow at MIN_ELBOW_FLEXION."""
+    u, f = body.bone_length(arm[1]), body.bone_length(arm[2])
+    return float(np.sqrt(u * u + f * f + 2 * u * f * np.cos(MIN_ELBOW_FLEXION)))
+
+
+def palm_targets(contacts: np.ndarray, height: float, sdf: Sdf | None = None) -> np.ndarray:
+    """(2, 3) where the palms are pinned: each contact moved out of the chair by a palm radius
+    along the distance field's gradient (up when no field is given: contacts are on top faces), so
+    a pinned hand rests on the surface instead of inside it."""
+    c = np.asarray(contacts, float).copy()
+    r = PALM_RADIUS_FRACTION * height
+    ok = ~np.isnan(c).any(-1)
+    if not ok.any():
+        return c
+    if sdf is None:
+        c[ok, 2] += r
+        return c
+    p = c[ok]
+    for _ in range(3):
+        e = 1e-3
+        grad = np.stack([(sdf(p + e * np.eye(3)[k]) - sdf(p - e * np.eye(3)[k])) / (2 * e) for k in range(3)], -1)
+        grad /= np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-9)
+        p = p + np.maximum(r - sdf(p), 0.0)[:, None] * grad
+    c[ok] = p
+    return c
+
+
+def _smooth(x: np.ndarray, frames: int) -> np.ndarray:
+    """Hann smoothing along axis 0 (edge padded)."""
+    if frames < 3 or len(x) < 2:
+        return x
+    k = np.hanning(frames + 2)[1:-1]
+    k /= k.sum()
+    pad = frames // 2
+    xp = np.pad(x, [(pad, pad)] + [(0, 0)] * (x.ndim - 1), mode="edge")
+    return np.stack([np.convolve(xp[:, i], k, mode="valid") for i in range(x.shape[1])], 1) if x.ndim == 2 else \
+        np.convolve(xp, k, mode="valid")
+
+
+def _rotate_subtree(glob: np.ndarray, root: int, rot: np.ndarray) -> None:
+    """Turn joint `root` and everything below it by world rotations rot (T, 3, 3), in place."""
+    below = [j for j in range(len(PARENTS)) if _descends(j, root)]
+    glob[:, below] = rot[:, None] @ glob[:, below]
+
+
+def _needed_angle(pivot: np.ndarray, point: np.ndarray, target: np.ndarray, reach: float,
+                  cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest rotation (angle <= cap, axis) about `pivot` that brings `point` within `reach`
+    of `target` (or as close as the cap allows), per frame."""
+    a, t = point - pivot, target - pivot
+    ax = np.cross(a, t)
+    ax /= np.maximum(np.linalg.norm(ax, axis=-1, keepdims=True), 1e-12)
+    lo, hi = np.zeros(len(a)), np.full(len(a), cap)
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        moved = (axis_angle_to_matrix(ax * mid[:, None]) @ a[..., None])[..., 0]
+        ok = np.linalg.norm(moved - t, axis=-1) <= reach
+        hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
+    far = np.linalg.norm(a - t, axis=-1) > reach
+    return np.where(far, hi, 0.0), ax
+
+
+def _share_reach(glob: np.ndarray, joints: np.ndarray, body: Body, targets: np.ndarray,
+                 weights: np.ndarray) -> np.ndarray:
+    """Lean the spine and raise the collars (in `glob`, in place) where a pinned palm target is
+    beyond the arm's reach at its elbow limit; returns the (T,) lean angle. The lean is the blend
+    of both hands' needs weighted by need (no switching between hands), smoothed over time."""
+    pivot = joints[:, JOINT_INDEX["Spine1"]]
+    rotvec = np.zeros((len(glob), 3))
+    total = np.zeros(len(glob))
     for h, arm in enumerate(ARMS):
-        if np.isnan(contacts[h]).any():
+        if np.isnan(targets[h]).any():
             continue
-        reach = REACH_SHARE * (body.bone_length(arm[1]) + body.bone_length(arm[2]))
-        sh = joints[:, JOINT_INDEX[arm[0]]] - joints[:, pivot_j]
-        hand = joints[:, JOINT_INDEX[arm[3]]] - joints[:, JOINT_INDEX[arm[2]]]   # moves with the trunk, ~rigid
-        tgt = contacts[h] - hand - joints[:, pivot_j]                            # where the wrist must go
-        deficit = np.linalg.norm(sh - tgt, axis=-1) - reach
-        ax = np.cross(sh, tgt)
-        ax /= np.maximum(np.linalg.norm(ax, axis=-1, keepdims=True), 1e-12)
-        lo = np.zeros(len(glob))
-        hi = np.full(len(glob), MAX_LEAN)
-        for _ in range(24):          # the smallest angle that brings the shoulder within reach
-            mid = 0.5 * (lo + hi)
-            moved = (axis_angle_to_matrix(ax * mid[:, None]) @ sh[..., None])[..., 0]
-            ok = np.linalg.norm(moved - tgt, axis=-1) <= reach
-            hi, lo = np.where(ok, mid, hi), np.where(ok, lo, mid)
-        need = np.where(deficit > 0, hi, 0.0) * weights[:, h]
-        take = (deficit > worst) & (need > 0)
-        angle, axis = np.where(take, need, angle), np.where(take[:, None], ax, axis)
-        worst = np.where(take, deficit, worst)
-    on = angle > 1e-6
-    if on.any():
-        rot = axis_angle_to_matrix(axis[on] * angle[on, None])
-        glob[np.ix_(on, above)] = rot[:, None] @ glob[np.ix_(on, above)]
-        # The neck turns the lean back, so the head keeps looking ahead rather than down.
-        back = axis_angle_to_matrix(axis[on] * (-HEAD_KEEP * angle[on])[:, None])
-        glob[np.ix_(on, head)] = back[:, None] @ glob[np.ix_(on, head)]
+        hand = joints[:, JOINT_INDEX[arm[3]]] - joints[:, JOINT_INDEX[arm[2]]]
+        wrist_t = targets[h] - hand
+        need, ax = _needed_angle(pivot, joints[:, JOINT_INDEX[arm[0]]], wrist_t, REACH_AIM * arm_reach(body, arm),
+                                 MAX_LEAN)
+        need = need * weights[:, h]
+        rotvec += need[:, None] * need[:, None] * ax
+        total += need
+    rotvec = _smooth(rotvec / np.maximum(total, 1e-9)[:, None], TRUNK_SMOOTH)
+    angle = np.linalg.norm(rotvec, axis=-1)
+    rotvec *= (np.minimum(angle, MAX_LEAN) / np.maximum(angle, 1e-12))[:, None]
+    if angle.max() > 1e-6:
+        done = 0.0
+        for name, share in SPINE_SHARE:     # rotations at Spine1, 2, 3 compose to the full lean
+            _rotate_subtree(glob, JOINT_INDEX[name], axis_angle_to_matrix(rotvec * share))
+            done += share
+        head = JOINT_INDEX["Neck"]
+        _rotate_subtree(glob, head, axis_angle_to_matrix(-HEAD_KEEP * done * rotvec))
+    return np.minimum(angle, MAX_LEAN)
+
+
+def _raise_collars(glob: np.ndarray, joints: np.ndarray, body: Body, targets: np.ndarray,
+                   weights: np.ndarray) -> None:
+    """Turn each collar (at most MAX_COLLAR) so a shoulder out of reach of its wrist target moves
+    towards it, smoothed over time (in `glob`, in place)."""
+    for h, arm in enumerate(ARMS):
+        if np.isnan(targets[h]).any() or not (weights[:, h] > 1e-4).any():
+            continue
+        collar = JOINT_INDEX[arm[0].replace("Shoulder", "Collar")]
+        hand = joints[:, JOINT_INDEX[arm[3]]] - joints[:, JOINT_INDEX[arm[2]]]
+        need, ax = _needed_angle(joints[:, collar], joints[:, JOINT_INDEX[arm[0]]], targets[h] - hand,
+                                 REACH_AIM * arm_reach(body, arm), MAX_COLLAR)
+        rotvec = _smooth(need[:, None] * weights[:, h, None] * ax, TRUNK_SMOOTH)
+        if np.abs(rotvec).max() > 1e-9:
+            _rotate_subtree(glob, collar, axis_angle_to_matrix(rotvec))
 
 
 def _descends(j: int, ancestor: int) -> bool:
@@ -177,28 +308,164 @@ def _descends(j: int, ancestor: int) -> bool:
 
 
 def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contacts: np.ndarray,
-                  weights: np.ndarray, foot_contact: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  weights: np.ndarray, foot_contact: np.ndarray | None = None, sdf: Sdf | None = None,
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """Pin the palms (and, with `foot_contact` (T, 2), the feet): returns new local rotations
     (T, 24, 3, 3) and world joints (T, 24, 3). `weights` (T, 2) from `contact_weights`; the palm
-    goes `weight` of the way to its contact; a foot in contact stays where it landed."""
+    goes `weight` of the way to its target (`palm_targets`: the contact lifted off the surface by
+    a palm radius, along `sdf`'s gradient when a world distance function is given); the reach is
+    shared by collar, spine and elbow within their limits; a foot in contact stays where it landed
+    (pushed out of the chair when `sdf` says it landed inside)."""
     glob, joints = forward_kinematics(local_rot, pelvis, body.offsets)
     glob = glob.copy()
-    for _ in range(3 if (weights > 1e-4).any() else 0):   # the farther hand first, then the other
-        _lean_to_reach(glob, joints, body, contacts, weights)
+    targets = palm_targets(contacts, body.height, sdf)
+    if (weights > 1e-4).any():
+        _share_reach(glob, joints, body, targets, weights)
         glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
         glob = glob.copy()
+        _raise_collars(glob, joints, body, targets, weights)
+        glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+        glob = glob.copy()
+    fwd, left = _body_frame(joints)
     for h, arm in enumerate(ARMS):
         on = weights[:, h] > 1e-4
         if on.any():
             palm = joints[on, JOINT_INDEX[arm[3]]]
-            _pin_limb(glob, joints, body, arm, palm + weights[on, h, None] * (contacts[h] - palm), on)
+            out = left * (1.0 if h == 0 else -1.0)
+            pole = np.array([0.0, 0.0, -1.0]) + 0.5 * out - 0.3 * fwd     # elbows down, out and back
+            reach = arm_reach(body, arm) / (body.bone_length(arm[1]) + body.bone_length(arm[2]))
+            _pin_limb(glob, joints, body, arm, palm + weights[on, h, None] * (targets[h] - palm), on, pole,
+                      reach=reach, soft=REACH_AIM * reach)
     if foot_contact is not None:
-        targets, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        _pivot_feet(glob, joints, fwd, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+        glob = glob.copy()
+        targets_f, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        if sdf is not None:
+            targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
+        targets_f = _keep_feet_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        targets_f, fw = _swing_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         for f, leg in enumerate(LEGS):
             on = fw[:, f] > 1e-4
             if on.any():
                 ball = joints[on, JOINT_INDEX[leg[3]]]
-                _pin_limb(glob, joints, body, leg, ball + fw[on, f, None] * (targets[on, f] - ball), on)
+                _pin_limb(glob, joints, body, leg, ball + fw[on, f, None] * (targets_f[on, f] - ball), on, fwd)
     local = global_to_local(glob)
     _, new_joints = forward_kinematics(local, pelvis, body.offsets)
     return local, new_joints
+
+
+FEET_APART = 0.08              # m: a pinned ball of the foot stays this far on its own side of the other
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
+def _separation(balls: np.ndarray, heel: np.ndarray, left: np.ndarray, f: int, sign: float) -> np.ndarray:
+    """(T,) how far foot f is on its own side of the other one along the hips' left (sign +1 for
+    the left foot), the smaller of the balls' and the ankles' separations."""
+    ankles = balls - heel
+    return np.minimum(sign * np.sum((balls[:, f] - balls[:, 1 - f]) * left, -1),
+                      sign * np.sum((ankles[:, f] - ankles[:, 1 - f]) * left, -1))
+
+
+FEET_SHIFT_MAX = 0.05          # m: a pin is moved at most this far to uncross the feet
+
+
+def _keep_feet_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
+                     foot_z: float) -> np.ndarray:
+    """Foot targets (T, 2, 3) moved sideways so a pinned foot stays on its own side of the other
+    one in the hips' heading frame (turning on the spot, the hips swing over a pinned foot and the
+    feet cross). Each pin moves once, by its worst overlap, for its whole stretch, so the foot
+    still does not slide while planted; an overlap over FEET_SHIFT_MAX is left as it is (moving a
+    long pin further displaces the whole stretch, and releasing it lets the networks' foot slide:
+    measured both ways on the fixed scenes, both worse). Only frames with both feet near the
+    floor count (a raised, crossed leg is a pose), and only while the body moves (turning, as
+    REPLANT_PELVIS_SPEED): a still, seated pose never moves a pin it shares with the approach."""
+    out = targets.copy()
+    feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
+    heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]     # ankle = ball - heel
+    moving = np.linalg.norm(np.gradient(joints[:, 0], axis=0), axis=-1) * 30.0 > REPLANT_PELVIS_SPEED
+    for _ in range(2):
+        held = np.where((weights > 1e-4)[..., None], out, feet)
+        low = (held[..., 2] < foot_z + SWING_LOW).all(1) & moving
+        for f, sign in ((0, 1.0), (1, -1.0)):
+            sep = np.where(low, _separation(held, heel, left, f, sign), np.inf)
+            for a, b in _runs(weights[:, f] > 1e-4):
+                worst = a + int(np.argmin(sep[a:b]))
+                need = FEET_APART - sep[worst]
+                if 0 < need <= FEET_SHIFT_MAX:
+                    out[a:b, f, :2] += (need * sign * left[worst])[:2]
+    return out
+
+
+MAX_FOOT_YAW = np.radians(35.0)   # a foot on the floor points at most this far from the hips' heading
+
+
+def _pivot_feet(glob: np.ndarray, joints: np.ndarray, fwd: np.ndarray, foot_z: float) -> None:
+    """Turn each foot near the floor about the vertical (in `glob`, in place) so it points within
+    MAX_FOOT_YAW of the hips' heading: in a turn the hips swing round while the networks (and a
+    pinned foot) keep the foot's old heading, the heel ends up beyond the other foot and the
+    ankles cross. Pinned feet then pivot on the ball, as people turn."""
+    for leg in LEGS:
+        a, b = JOINT_INDEX[leg[2]], JOINT_INDEX[leg[3]]
+        d = joints[:, b, :2] - joints[:, a, :2]
+        rel = np.arctan2(fwd[:, 0] * d[:, 1] - fwd[:, 1] * d[:, 0], np.sum(fwd[:, :2] * d, -1))
+        low = _ramp(-(joints[:, b, 2] - foot_z), -SWING_LOW, -0.5 * SWING_LOW)
+        delta = _smooth((np.clip(rel, -MAX_FOOT_YAW, MAX_FOOT_YAW) - rel) * low, SMOOTH_FRAMES)
+        if np.abs(delta).max() > 1e-6:
+            rot = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]) * delta[:, None])
+            glob[:, [a, b]] = rot[:, None] @ glob[:, [a, b]]
+
+
+SWING_LOW = 0.15               # m above the standing foot height: feet this low are both on the floor
+
+
+def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
+                 foot_z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where a foot that is not pinned crosses the other one near the floor (the networks' steps
+    in a turn), move it sideways to its own side (a foot in the air may move; a raised, crossed
+    leg is a pose and is left alone). Returns the targets and weights with those frames added."""
+    feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
+    heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
+    held = np.where((weights > 1e-4)[..., None], targets, feet)
+    low = (held[..., 2] < foot_z + SWING_LOW).all(1)
+    out_t, out_w = targets.copy(), weights.copy()
+    for f, sign in ((0, 1.0), (1, -1.0)):
+        sep = _separation(held, heel, left, f, sign)
+        free = weights[:, f] <= 1e-4
+        bad = free & low & (sep < FEET_APART)
+        if not bad.any():
+            continue
+        both_free = free & (weights[:, 1 - f] <= 1e-4)      # both swinging: each moves half the way
+        need = np.where(bad, (FEET_APART - sep) * np.where(both_free, 0.5, 1.0), 0.0)
+        w = _ease(bad.astype(float), FOOT_BLEND)
+        # The shift spreads over the eased frames (largest need nearby), so the foot moves smoothly.
+        need = np.maximum.reduce([np.roll(need, k) for k in range(-FOOT_BLEND - 4, FOOT_BLEND + 5)])
+        swing = feet[:, f] + (need * sign)[:, None] * left
+        use = free & (w > 1e-4)
+        out_t[use, f] = swing[use]
+        out_w[use, f] = w[use]
+    return out_t, out_w
+
+
+def _out_of_chair(points: np.ndarray, sdf: Sdf, radius: float, reach: float = 0.6) -> np.ndarray:
+    """Floor targets (..., 3) inside the chair (closer than `radius` to it) moved horizontally by
+    the shortest way out, searched over 24 directions in 1 cm steps up to `reach` (a gradient
+    would point down through a chair base standing on the floor)."""
+    p = points.reshape(-1, 3).copy()
+    bad = np.flatnonzero(sdf(p) < radius)
+    if len(bad):
+        ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        dirs = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], -1)
+        steps = np.arange(1, int(reach / 0.01) + 1) * 0.01
+        cand = p[bad, None, None] + steps[None, None, :, None] * dirs[None, :, None]      # (N, 24, S, 3)
+        free = sdf(cand) >= radius
+        first = np.where(free.any(-1), free.argmax(-1), len(steps))                     # (N, 24)
+        best = first.argmin(-1)
+        ok = first[np.arange(len(bad)), best] < len(steps)
+        moved = cand[np.arange(len(bad)), best, np.minimum(first[np.arange(len(bad)), best], len(steps) - 1)]
+        p[bad[ok]] = moved[ok]
+    return p.reshape(points.shape)

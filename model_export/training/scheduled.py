@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=2e-4)
     ap.add_argument("--palm-weight", type=float, default=0.5)
     ap.add_argument("--control", choices=("couch", "baseline"), default="couch")
-    ap.add_argument("--features", default=None, help="a stride-1 features.npz to reuse (model_export.dataset)")
+    ap.add_argument("--features", default=None, help="a stride-1 features.npz to reuse (model_export.training.dataset)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     ap.add_argument("--tiny", action="store_true", help="the base run was trained with --tiny")
     args = ap.parse_args(argv)
