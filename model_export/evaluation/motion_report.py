@@ -354,7 +354,8 @@ def render_transitions(clips: list[dict[str, Any]], out_png: str | Path, n: int 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model_export.evaluation.motion_report", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m model_export.evaluation.motion_report",
+                                 description=__doc__.splitlines()[0])
     ap.add_argument("clips", nargs="*", help="capture .npz sequences or BVH takes")
     ap.add_argument("--out", required=True)
     ap.add_argument("--scenes", action="store_true", help="also the shipped model on the fixed scenes, lock on and off")
