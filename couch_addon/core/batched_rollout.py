@@ -32,6 +32,7 @@ from .rollout import (
     Track,
     clip_to_data,
     is_baseline,
+    pelvis_on_root,
     phase_clock,
     plan_track,
     standing_state,
@@ -216,7 +217,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         else:
             x[:, _XJ] = F.joint_block(joints[rows], glob[rows], r_root, r_yaw, prev[rows])
         x[:, _XPHI] = F.phase_block(phase[rows])
-        y = models.posenet(clip_to_data(models, x))
+        y = pelvis_on_root(models.posenet(clip_to_data(models, x)))
         # --- to frame i+1 (rollout.apply_output)
         nxt = np.minimum(i + 1, tr.length[rows] - 1)
         n_root = np.zeros((a, 3))

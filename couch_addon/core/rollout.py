@@ -297,6 +297,18 @@ def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple
     return _walk_phase(predicted), False
 
 
+_PELVIS_XY = F.POSENET_OUTPUT.slice("J").start + np.arange(2)
+
+
+def pelvis_on_root(y: np.ndarray) -> np.ndarray:
+    """PoseNet's output (..., 321) with the pelvis's ground offset from the root set to 0: the root
+    is the pelvis projected on the floor, so that offset is 0 in every training frame and the loss
+    never constrains it (its normalised std is the floor 1); the track decides where the pelvis is."""
+    y = np.array(y, copy=True)
+    y[..., _PELVIS_XY] = 0.0
+    return y
+
+
 def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> State:
     """Move to frame i+1: the root from the track, the body from PoseNet's output Y_{i+1}."""
     o = F.POSENET_OUTPUT
@@ -304,6 +316,7 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     root = np.array([track.xy[nxt, 0], track.xy[nxt, 1], 0.0])
     yaw = float(track.yaw[nxt])
     rot = rot_z(yaw)
+    y = pelvis_on_root(y)
     j = y[o.slice("J")].reshape(NUM_NET_JOINTS, 12)
     pelvis = j[0, :3] @ rot.T + root
     glob22 = rot @ sixd_to_matrix(j[:, 3:9])
@@ -514,7 +527,8 @@ def finish_motion(out: dict[str, np.ndarray], body: Body, scene: Scene, frames: 
         if offsets is not None:
             seated_now = style_weights(frames, seated, stand_start) > 0
             feet |= seated_now[:, None] & np.array(PLANTED_FEET.get(style, (True, True)))[None]
-        local, joints = lock_contacts(local, joints[:, 0], body, scene.contacts, weights, feet)
+        local, joints = lock_contacts(local, joints[:, 0], body, scene.contacts, weights, feet,
+                                      sdf=sensors.posed_sdf(scene.field, scene.chair_pose))
     return Motion(local, joints[:, 0].copy(), joints, out["phase"], out["hand_phase"], out["sitting"],
                   scene.contacts.copy(), out["events"])
 

@@ -211,8 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--stride", type=int, default=3, help="use every n-th frame for PoseNet pairs")
     ap.add_argument("--workers", type=int, default=None)
+    ap.add_argument("--limit", type=int, default=None, help="only the first N sequences")
     args = ap.parse_args(argv)
-    arrays = build(args.capture, args.stride, args.workers)
+    arrays = build(args.capture, args.stride, args.workers, limit=args.limit)
     np.savez(args.out, **arrays)
     for k, v in arrays.items():
         print(f"{k:32s} {v.shape}")

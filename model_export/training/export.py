@@ -24,17 +24,21 @@ from __future__ import annotations
 import io
 import json
 import os
+import sys
 import zipfile
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from torch import nn
 
 from couch_addon.core.features import layout_fingerprint
 from couch_addon.core.nets import FORMAT_VERSION
-from model_export.training.contactnet import NUM_COORDS
+from model_export.training.contactnet import NUM_COORDS, ContactNet, ContactNetConfig
+from model_export.training.controlnet import ControlNet, ControlNetConfig
+from model_export.training.posenet import PoseNet, PoseNetConfig
 
 NETWORKS = ("posenet", "controlnet", "contactnet")
 NORM_NAMES = ("x_mean", "x_std", "y_mean", "y_std")
@@ -91,6 +95,70 @@ def export_models(path: str | Path, posenet: nn.Module | None, controlnet: nn.Mo
     return path
 
 
+def make_model(net: str, tiny: bool) -> nn.Module:
+    """A network of the shipped sizes (or the small `tiny` ones the tests train)."""
+    if net == "posenet":
+        return PoseNet(PoseNetConfig(num_experts=4, expert_hidden=(64,), i_encoder=(64, 16), e_encoder=(32, 8),
+                                     gating_hidden=(16,)) if tiny else PoseNetConfig())
+    if net == "controlnet":
+        return ControlNet(ControlNetConfig(hidden=32) if tiny else ControlNetConfig())
+    return ContactNet(ContactNetConfig(hidden=(64, 64), latent=8) if tiny else ContactNetConfig())
+
+
+def load_networks(source: Path, tiny: bool = False) -> tuple[dict[str, torch.nn.Module], dict[str, np.ndarray]]:
+    """The torch networks and normalisation stats ("<net>/x_mean", ...) of a run folder (its
+    <net>.final.pt and <net>.norm.npz) or of an exported model file (read without the layout check,
+    so an older file can seed a fine-tune)."""
+    models: dict[str, torch.nn.Module] = {}
+    norm: dict[str, np.ndarray] = {}
+    if source.is_dir():
+        for net in NETWORKS:
+            if not (source / f"{net}.final.pt").exists():
+                continue
+            m = make_model(net, tiny)
+            m.load_state_dict(torch.load(source / f"{net}.final.pt", map_location="cpu", weights_only=False)["model"])
+            models[net] = m.eval()
+            with np.load(source / f"{net}.norm.npz") as st:
+                norm.update({f"{net}/{k}": st[k] for k in st.files})
+        return models, norm
+    with np.load(source) as f:
+        arrays = {k: f[k] for k in f.files}
+    for net in (str(n) for n in arrays["networks"]):
+        config = json.loads(str(arrays[f"config/{net}"]))
+        m = make_model(net, tiny)
+        m = type(m)(type(m.config)(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}))
+        prefix = f"weights/{net}/"
+        m.load_state_dict({k[len(prefix):]: torch.from_numpy(v.astype(np.float32))
+                           for k, v in arrays.items() if k.startswith(prefix)})
+        models[net] = m.eval()
+        norm.update({k[len("norm/"):]: v for k, v in arrays.items() if k.startswith(f"norm/{net}/")})
+    return models, norm
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Assemble one model file from networks trained in different runs (e.g. a fine-tuned PoseNet)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m model_export.training.export", description=main.__doc__)
+    for net in NETWORKS:
+        ap.add_argument(f"--{net}", required=True, help=f"run folder or model file holding {net}")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    parts: dict[str, nn.Module] = {}
+    norm: dict[str, np.ndarray] = {}
+    sources = {net: Path(getattr(args, net)) for net in NETWORKS}
+    for net, src in sources.items():
+        models, stats = load_networks(src)
+        if net not in models:
+            ap.error(f"{src} holds no {net}")
+        parts[net] = models[net].eval()
+        norm.update({k: v for k, v in stats.items() if k.startswith(net + "/")})
+    path = export_models(args.out, parts["posenet"], parts["controlnet"], parts["contactnet"], norm,
+                         {"assembled_from": {k: str(v) for k, v in sources.items()}, "control": "couch"})
+    print(f"wrote {path}")
+    return 0
+
+
 def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Deterministic, uncompressed, atomic ``.npz`` writer (tmp file + os.replace)."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -105,3 +173,7 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

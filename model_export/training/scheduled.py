@@ -32,8 +32,7 @@ import torch
 from couch_addon.core import features as F
 from couch_addon.core.skeleton import JOINT_INDEX
 from model_export.training.dataset import build
-from model_export.training.export import export_models
-from model_export.training.train import NETWORKS, make_model
+from model_export.training.export import export_models, load_networks
 
 J_IN, J_OUT = F.POSENET_INPUT.slice("J"), F.POSENET_OUTPUT.slice("J")
 C_IN = F.POSENET_INPUT.slice("C")
@@ -42,34 +41,6 @@ FEET = (JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"])
 KEYS = len(F.CONTROL_OFFSETS)
 PALM_SCALE = 0.05          # m: a palm error of 5 cm costs as much as one unit of normalised MSE
 FLOOR_FEET = 0.10          # m: recorded lower foot below this = standing or walking (grounded)
-
-
-def load_run(source: Path, tiny: bool = False) -> tuple[dict[str, torch.nn.Module], dict[str, np.ndarray]]:
-    """The networks and normalisation stats of a run folder or of an exported model file."""
-    models: dict[str, torch.nn.Module] = {}
-    norm: dict[str, np.ndarray] = {}
-    if source.is_dir():
-        for net in NETWORKS:
-            if not (source / f"{net}.final.pt").exists():
-                continue
-            m = make_model(net, tiny)
-            m.load_state_dict(torch.load(source / f"{net}.final.pt", map_location="cpu", weights_only=False)["model"])
-            models[net] = m.eval()
-            with np.load(source / f"{net}.norm.npz") as st:
-                norm.update({f"{net}/{k}": st[k] for k in st.files})
-        return models, norm
-    with np.load(source) as f:
-        arrays = {k: f[k] for k in f.files}
-    for net in (str(n) for n in arrays["networks"]):
-        config = json.loads(str(arrays[f"config/{net}"]))
-        m = make_model(net, tiny)
-        m = type(m)(type(m.config)(**{k: tuple(v) if isinstance(v, list) else v for k, v in config.items()}))
-        prefix = f"weights/{net}/"
-        m.load_state_dict({k[len(prefix):]: torch.from_numpy(v.astype(np.float32))
-                           for k, v in arrays.items() if k.startswith(prefix)})
-        models[net] = m.eval()
-        norm.update({k[len("norm/"):]: v for k, v in arrays.items() if k.startswith(f"norm/{net}/")})
-    return models, norm
 
 
 def window_starts(x: np.ndarray, y: np.ndarray, steps: int) -> np.ndarray:
@@ -164,10 +135,10 @@ def keep_control_out_of_dropout(model: torch.nn.Module) -> None:
     class KeepControl(torch.nn.Module):
         def __init__(self) -> None:
             super().__init__()
-            self.first = True
+            self.drop = drop            # a submodule, so train()/eval() reach it
 
         def forward(self, h: torch.Tensor) -> torch.Tensor:
-            out = drop(h)
+            out = self.drop(h)
             if self.training and h.shape[1] == model.config.expert_input_size:
                 out = out.clone()
                 out[:, c_pos] = h[:, c_pos]
@@ -192,7 +163,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     out.mkdir(parents=True, exist_ok=True)
-    base_models, norm = load_run(base, tiny)
+    base_models, norm = load_networks(base, tiny)
     if features is not None:
         with np.load(features) as f:
             data = {k: f[k] for k in ("train_posenet_x", "train_posenet_y", "train_posenet_aux")}
@@ -205,6 +176,13 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     aux = np.concatenate([aux, reach.astype(np.float32)], 1)
     if control == "baseline":
         x[:, C_IN] = F.baseline_control_from_control(x[:, C_IN]).astype(x.dtype)
+        # The baseline's C means something else than COUCH's: normalise it by its own statistics.
+        c = x[:, C_IN].astype(np.float64)
+        std = c.std(0)
+        norm["posenet/x_mean"] = norm["posenet/x_mean"].copy()
+        norm["posenet/x_std"] = norm["posenet/x_std"].copy()
+        norm["posenet/x_mean"][C_IN] = c.mean(0)
+        norm["posenet/x_std"][C_IN] = np.where(std < 1e-3, 1.0, std)
     starts = window_starts(x, y, steps + 1)
     if not len(starts):
         raise SystemExit(f"no runs of {steps + 1} consecutive frames in {capture}")
@@ -267,7 +245,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     model.eval()
     torch.save({"model": model.state_dict(), "config": model.config}, out / "posenet.final.pt")
     np.savez(out / "posenet.norm.npz", **{k.split("/")[1]: v for k, v in norm.items() if k.startswith("posenet/")})
-    other_models, other_norm = load_run(others, tiny) if others is not None else (base_models, norm)
+    other_models, other_norm = load_networks(others, tiny) if others is not None else (base_models, norm)
     norm_all = {**{k: v for k, v in other_norm.items() if not k.startswith("posenet/")},
                 **{k: v for k, v in norm.items() if k.startswith("posenet/")}}
     summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
@@ -287,7 +265,8 @@ class BaselineRolloutLoss(RolloutLoss):
     """The NSM+Control baseline trained the same way: its C (the straight line palm -> contact and
     on/off flags) is rebuilt from its own palm every frame, as the rollout builds it."""
 
-    def __call__(self, model, xn, yn, aux, starts, gen):  # type: ignore[override]
+    def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
+                 starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         b = len(starts)
         x = xn[starts].clone()
         mse_sum = palm_sum = torch.zeros(())

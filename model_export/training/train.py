@@ -25,11 +25,11 @@ import numpy as np
 import torch
 
 from couch_addon.core import features as F
-from model_export.training.contactnet import ContactNet, ContactNetConfig, ContactNetLoss
-from model_export.training.controlnet import ControlNet, ControlNetConfig, ControlNetLoss
+from model_export.training.contactnet import ContactNetLoss
+from model_export.training.controlnet import ControlNetLoss
 from model_export.training.dataset import build, contactnet_samples
-from model_export.training.export import export_models
-from model_export.training.posenet import PoseNet, PoseNetConfig, posenet_loss
+from model_export.training.export import export_models, load_networks, make_model
+from model_export.training.posenet import posenet_loss
 from model_export.training.trainer import fit
 
 NETWORKS = ("contactnet", "controlnet", "posenet")
@@ -129,15 +129,6 @@ def prepare(net: str, data: dict[str, np.ndarray]) -> tuple[dict, dict, dict[str
     raise ValueError(f"unknown network {net!r}; expected one of {NETWORKS} or 'all'")
 
 
-def make_model(net: str, tiny: bool) -> torch.nn.Module:
-    if net == "posenet":
-        return PoseNet(PoseNetConfig(num_experts=4, expert_hidden=(64,), i_encoder=(64, 16), e_encoder=(32, 8),
-                                     gating_hidden=(16,)) if tiny else PoseNetConfig())
-    if net == "controlnet":
-        return ControlNet(ControlNetConfig(hidden=32) if tiny else ControlNetConfig())
-    return ContactNet(ContactNetConfig(hidden=(64, 64), latent=8) if tiny else ContactNetConfig())
-
-
 def noisy_j_loss(sigma: float) -> Any:
     """PoseNet's loss with Gaussian noise (in normalised units) on the J input while training: a
     cheap stand-in for scheduled sampling, so the network learns to correct a drifting pose."""
@@ -164,7 +155,9 @@ def train_one(net: str, data: dict[str, np.ndarray], out: Path, *, tiny: bool, s
             raise ValueError("--j-noise applies to PoseNet only")
         loss = noisy_j_loss(j_noise)
     model = make_model(net, tiny)
-    if init is not None:
+    if init is not None and init.suffix == ".npz":        # an exported model file (e.g. the shipped one)
+        model.load_state_dict(load_networks(init, tiny)[0][net].state_dict())
+    elif init is not None:
         model.load_state_dict(torch.load(init, map_location="cpu", weights_only=False)["model"])
     settings = {**(TINY if tiny else DEFAULTS)[net], **{k: v for k, v in overrides.items() if v is not None}}
     t0 = time.time()
@@ -235,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--features", default=None, help="features.npz to reuse (default OUT/features.npz)")
     ap.add_argument("--control", choices=("couch", "baseline"), default="couch",
                     help="baseline: PoseNet sees the contacts directly, no ControlNet (NSM+Control)")
-    ap.add_argument("--init", default=None, help="start from this <net>.final.pt (fine-tuning; one network)")
+    ap.add_argument("--init", default=None,
+                    help="start from this <net>.final.pt or model file (fine-tuning; one network)")
     ap.add_argument("--j-noise", type=float, default=0.0, help="PoseNet: noise on the J input while training")
     ap.add_argument("--tiny", action="store_true", help="small networks, few epochs")
     ap.add_argument("--float16", action="store_true", help="store exported weights as float16")

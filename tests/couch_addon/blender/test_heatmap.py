@@ -150,13 +150,15 @@ def test_box_chair_gets_a_texture_and_comes_back_exactly(models, tmp_path: Path)
     nearest = np.sqrt(((points[covered][:, None] - contacts[None]) ** 2).sum(-1).min(1))
     assert (nearest > 0.25).mean() > 0.2 and hot[nearest > 0.25].max() < 1e-3
 
-    # Cycles shows it: red/yellow hot spots on the otherwise grey chair.
+    # Cycles shows it: coloured hot spots on the otherwise grey chair.
     png = preview.render_preview(bpy.context.scene, str(tmp_path / "heat.png"), objects=[obj],
                                  resolution=(120, 90), samples=4)[0]
     from matplotlib.image import imread
 
     rgb = imread(png)[..., :3]
-    assert ((rgb[..., 0] - rgb[..., 2]) > 0.3).sum() > 5
+    # (Coloured, not only red: ContactNet's samples spread over the seat since issue 11, so at this
+    # size most spots render in the map's middle colours.)
+    assert ((rgb.max(-1) - rgb.min(-1)) > 0.2).sum() > 5     # the grey chair and floor: about 0
 
     # Painting again replaces the first heatmap; one removal restores everything.
     heatmap.paint_heatmap(obj, models, field, POSE, samples=64, seed=4)

@@ -30,6 +30,7 @@ from model_export.data.capture_format import (
 )
 from model_export.data.capture_report import BOUNDS, COVERAGE_MIN_SEQUENCES, main, report
 from model_export.data.synth.__main__ import synthesize
+from model_export.data.synth.sequence import VARIANTS
 from model_export.data.synth.subjects import SUBJECTS
 
 J = JOINT_INDEX
@@ -103,8 +104,8 @@ def test_coverage_is_complete(report_json: tuple[int, dict[str, Any]]) -> None:
     assert all(cov["contact_type"][k] > 0 for k in CONTACT_TYPES), cov["contact_type"]
     assert set(cov["chair_family"]) == set(FAMILIES) and min(cov["chair_family"].values()) > 0
     assert all(cov["style"][k] > 0 for k in SEATED_STYLES), cov["style"]
-    assert cov["subject"] == {str(s.subject_id): N_SEQUENCES // len(SUBJECTS) + (s.subject_id < N_SEQUENCES % 6)
-                              for s in SUBJECTS}
+    groups = np.arange(N_SEQUENCES) // VARIANTS          # the variants of a group share their subject
+    assert cov["subject"] == {str(s.subject_id): int(np.sum(groups % len(SUBJECTS) == s.subject_id)) for s in SUBJECTS}
     assert len(cov["start_direction_deg"]) == 8
     assert sum(cov["start_direction_deg"].values()) == N_SEQUENCES
 

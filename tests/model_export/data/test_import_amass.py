@@ -16,7 +16,7 @@ from model_export.data.synth.sequence import generate
 
 
 def test_smplh_120fps(tmp_path: Path) -> None:
-    seq = generate(2, 0)
+    seq = generate(6, 0)          # subject 2 (1.72 m): sequences come in groups of three per subject
     body = make_body(1.70)
     rot = quat_to_matrix(seq["local_rot"].astype(np.float64))
     _, joints = forward_kinematics(rot, seq["root_pos"].astype(np.float64), body.offsets)

@@ -21,7 +21,7 @@ from model_export.data.to_bvh import sequence_to_bvh
 def imported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, dict, dict]:
     src = tmp_path_factory.mktemp("src")
     out = tmp_path_factory.mktemp("out") / "captures"
-    a = generate(1, 0)  # both_seat contact
+    a = generate(0, 0)  # both_seat contact
     save_sequence(src / "a.npz.tmp", a)
     sequence_to_bvh(src / "a.npz.tmp", src / "a_take.bvh")
     (src / "a.npz.tmp").unlink()

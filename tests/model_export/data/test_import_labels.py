@@ -44,7 +44,8 @@ def test_phases_agree(labelled) -> None:
         circ = np.minimum(d, 1 - d)
         assert circ[walk].mean() < 0.08, (seq["sequence_id"], circ[walk].mean())
         assert d[~walk].mean() < 0.03, (seq["sequence_id"], d[~walk].mean())
-        assert np.abs(lab["hand_phase"] - seq["hand_phase"]).mean() < 0.03, seq["sequence_id"]
+        # Holds are longer since issue 11, so the ramps where the two differ weigh a little more.
+        assert np.abs(lab["hand_phase"] - seq["hand_phase"]).mean() < 0.035, seq["sequence_id"]
 
 
 def test_events_agree(labelled) -> None:

@@ -175,3 +175,36 @@ def test_rollout_training_rebuilds_c_as_the_rollout_does(capture: Path, tmp_path
     assert any(not torch.equal(a[k], b[k]) for k in a)
     summary = json.loads((tmp_path / "ss" / "scheduled.summary.json").read_text())
     assert summary["steps"] == 4 and np.isfinite(summary["last_palm_cm"])
+    # The model file reads back into torch (it seeds fine-tunes) with the same weights, and the
+    # assembling CLI rebuilds it array for array from its parts.
+    from model_export.training.export import load_networks
+    from model_export.training.export import main as export_main
+    back, _ = load_networks(out, tiny=True)
+    assert all(torch.equal(b[k], v) for k, v in back["posenet"].state_dict().items())
+    again = tmp_path / "again.npz"
+    assert export_main(["--posenet", str(out), "--controlnet", str(out), "--contactnet", str(out),
+                        "--out", str(again)]) == 0
+    with np.load(out) as x, np.load(again) as y:
+        assert all(np.array_equal(x[k], y[k]) for k in x.files if k != "config/export")
+
+
+def test_rollout_training_drops_inputs_but_never_c() -> None:
+    """While training, the experts' input dropout drops J and the trajectory but never C; in eval
+    mode nothing is dropped."""
+    import torch
+
+    from model_export.training.export import make_model
+    from model_export.training.scheduled import keep_control_out_of_dropout
+
+    model = make_model("posenet", True)
+    keep_control_out_of_dropout(model)
+    model.train()
+    rest = list(model.config.rest_indices)
+    c_pos = [rest.index(i) for i in range(F.POSENET_INPUT.slice("C").start, F.POSENET_INPUT.slice("C").stop)]
+    h = torch.ones(64, model.config.expert_input_size)
+    out = model.dropout(h)
+    assert torch.equal(out[:, c_pos], h[:, c_pos])
+    others = np.setdiff1d(np.arange(h.shape[1]), c_pos)
+    assert (out[:, others] == 0).float().mean() > 0.2          # about the configured 0.3
+    model.eval()
+    assert torch.equal(model.dropout(h), h)
