@@ -29,7 +29,7 @@ def imported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, dict
     v, f, _ = chair_by_id(a["chair_id"]).mesh()
     np.savez(src / "chair_a.npz", vertices=v, faces=f)
     (src / "a_take.chair.json").write_text(json.dumps({"mesh": "chair_a.npz", "pose": a["chair_pose"].tolist()}))
-    b = generate(2, 0)  # stands up; as an AMASS take on the template body, chair fitted
+    b = generate(24, 0)  # subject 2, stands up; as an AMASS take on the template body, chair fitted
     np.savez(src / "b_poses.npz", **to_amass_arrays(b["local_rot"], b["root_pos"], 30.0))
     c = generate(5, 0)
     sl = slice(0, 20)  # too short

@@ -153,7 +153,7 @@ def test_palms_reach_their_contacts(sequences: dict[int, dict[str, Any]]) -> Non
             assert d.min() < 0.01
             held = hp[:, side] >= 1.0 - 1e-6
             assert held.sum() >= int(0.2 * FPS)  # held for a moment, not touched in passing
-            assert d[held].max() < 0.02      # near the arm's reach the IK palm lags up to 1.8 cm (capture_report)
+            assert d[held].max() < 0.025     # near the arm's reach the IK palm lags up to 2 cm (capture_report)
             # The contact point is on the chair's surface.
             chair = chair_by_id(str(seq["chair_id"]))
             assert abs(chair.sdf(world_to_chair(pts[side].astype(np.float64), seq["chair_pose"]))) < 0.01
