@@ -397,6 +397,18 @@ def _snap(v: np.ndarray, max_deg: float) -> np.ndarray | None:
     return out
 
 
+def rest_joints(arm: bpy.types.Object, bone_names: list[str | None]) -> tuple[np.ndarray, float, np.ndarray]:
+    """The rig's rest frame (`rest_frame`), its world scale and the mapped bones' rest heads in that
+    frame (metres; NaN rows for unmapped joints): what the Body is read from, for every rig kind."""
+    _, scale = world_rotation_scale(arm)
+    c = rest_frame(arm, bone_names)
+    pos = np.full((len(JOINT_NAMES), 3), np.nan)
+    for j, n in enumerate(bone_names):
+        if n is not None:
+            pos[j] = c @ np.array(arm.data.bones[n].head_local) * scale
+    return c, scale, pos
+
+
 def rest_frame(arm: bpy.types.Object, bone_names: list[str | None]) -> np.ndarray:
     """C (3, 3): armature space to the canonical character frame (Z up, facing -Y, left +X) of the
     rig's rest pose, from its bones' rest heads (see the module docstring)."""
@@ -490,12 +502,7 @@ def find_rig(arm: bpy.types.Object, mapping: dict[str, str] | None = None) -> Ri
     if conv == "smpl" and prefix == "" and HEIGHT_PROPERTY in arm:
         conv = "couch"
     _check_hierarchy(arm, names)
-    _, scale = world_rotation_scale(arm)
-    c = rest_frame(arm, names)
-    pos = np.full((len(JOINT_NAMES), 3), np.nan)
-    for j, n in enumerate(names):
-        if n is not None:
-            pos[j] = c @ np.array(arm.data.bones[n].head_local) * scale
+    c, scale, pos = rest_joints(arm, names)
     for side, j in ((0, JOINT_INDEX["L_Hand"]), (1, JOINT_INDEX["R_Hand"])):
         if names[j] is not None:
             continue
@@ -574,12 +581,7 @@ def _find_humanoid(arm: bpy.types.Object, mapping: dict[str, str] | None) -> Rig
     if arm.data.bones[names[0]].use_connect:
         raise RigError(f"Armature '{arm.name}': the pelvis bone '{names[0]}' is connected to its parent, so it "
                        "cannot move; disconnect it in Edit Mode (Alt+P > Disconnect Bone).")
-    _, scale = world_rotation_scale(arm)
-    c = rest_frame(arm, names)
-    pos = np.full((len(JOINT_NAMES), 3), np.nan)
-    for j, n in enumerate(names):
-        if n is not None:
-            pos[j] = c @ np.array(arm.data.bones[n].head_local) * scale
+    c, scale, pos = rest_joints(arm, names)
     s1, s2, s3 = JOINT_INDEX["Spine1"], JOINT_INDEX["Spine2"], JOINT_INDEX["Spine3"]
     if names[s1] is None:
         pos[s1] = pos[0] + (pos[s3] - pos[0]) / 3.0

@@ -92,7 +92,7 @@ class RolloutLoss:
     def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
                  starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         b = len(starts)
-        gain = 0.75 + 0.3 * torch.rand(b, 2, 1, generator=gen)     # ControlNet's phases run lower than the data's
+        draw = self.window_draw(b, gen)
         x = xn[starts].clone()
         mse_sum = palm_sum = torch.zeros(())
         palm_err = []
@@ -101,29 +101,37 @@ class RolloutLoss:
             pred = model(x)
             mse_sum = mse_sum + torch.nn.functional.mse_loss(pred, yn[idx])
             j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
-            a = aux[idx + 1]
-            c_next = xn[idx + 1, C_IN] * self.xs[C_IN] + self.xm[C_IN]
-            on = a[:, 14:16]                                                 # reaching for or holding
             j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            a = aux[idx + 1]
+            reach = a[:, 14:16]                                                # reaching for or holding
             d = (palms(j_pred, a[:, :6]) - palms(j_rec, a[:, :6])).norm(dim=-1)       # (B, 2)
-            palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * on).sum() / on.sum().clamp(min=1.0)
-            palm_err.append((d * on).sum().item() / max(on.sum().item(), 1.0))
+            palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * reach).sum() / reach.sum().clamp(min=1.0)
+            palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
             if k + 1 == self.steps:
                 break
             # Grounding (rollout.apply_output): while standing, the lower foot on the floor.
             jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
-            rec = j_rec.reshape(b, F.NUM_JOINTS, 12)
-            low_rec = rec[:, list(FEET), 2].min(1).values
+            low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
             shift = torch.where(low_rec < FLOOR_FEET, low_rec - jj[:, list(FEET), 2].min(1).values.detach(), 0.0)
-            jj = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1)
-            j_fed = jj.reshape(b, -1)
+            j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
             x = xn[idx + 1].clone()
             x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
-            c = rebuilt_control(c_next, palms(j_fed, a[:, :6]), palms(j_rec, a[:, :6]), a[:, 12:14])
-            c[:, 42:] = (c[:, 42:].reshape(b, 2, KEYS) * gain).reshape(b, 14)
+            c = self.next_control(xn[idx + 1, C_IN] * self.xs[C_IN] + self.xm[C_IN], j_fed, j_rec, a, draw)
             x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
         loss = (mse_sum + self.palm_weight * palm_sum) / self.steps
         return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err))}
+
+    def window_draw(self, b: int, gen: torch.Generator) -> torch.Tensor | None:
+        """Per-window randomness: a gain on the hands' phases (ControlNet's run lower than the data's)."""
+        return 0.75 + 0.3 * torch.rand(b, 2, 1, generator=gen)
+
+    def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, j_rec: torch.Tensor, a: torch.Tensor,
+                     gain: torch.Tensor | None) -> torch.Tensor:
+        """C of the next frame, rebuilt from the network's own palm (see `rebuilt_control`)."""
+        b = len(c_rec)
+        c = rebuilt_control(c_rec, palms(j_fed, a[:, :6]), palms(j_rec, a[:, :6]), a[:, 12:14])
+        c[:, 42:] = (c[:, 42:].reshape(b, 2, KEYS) * gain).reshape(b, 14)
+        return c
 
 
 def keep_control_out_of_dropout(model: torch.nn.Module) -> None:
@@ -265,40 +273,17 @@ class BaselineRolloutLoss(RolloutLoss):
     """The NSM+Control baseline trained the same way: its C (the straight line palm -> contact and
     on/off flags) is rebuilt from its own palm every frame, as the rollout builds it."""
 
-    def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
-                 starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-        b = len(starts)
-        x = xn[starts].clone()
-        mse_sum = palm_sum = torch.zeros(())
-        palm_err = []
-        for k in range(self.steps):
-            idx = starts + k
-            pred = model(x)
-            mse_sum = mse_sum + torch.nn.functional.mse_loss(pred, yn[idx])
-            j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
-            j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
-            a = aux[idx + 1]
-            on = a[:, 12:14]
-            reach = a[:, 14:16]
-            d = (palms(j_pred, a[:, :6]) - palms(j_rec, a[:, :6])).norm(dim=-1)
-            palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * reach).sum() / reach.sum().clamp(min=1.0)
-            palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
-            if k + 1 == self.steps:
-                break
-            jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
-            low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
-            shift = torch.where(low_rec < FLOOR_FEET, low_rec - jj[:, list(FEET), 2].min(1).values.detach(), 0.0)
-            j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
-            x = xn[idx + 1].clone()
-            x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
-            rel = (palms(j_fed, a[:, :6]) - a[:, 6:12].reshape(b, 2, 3)) * on[..., None]
-            u = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
-            line = (rel[:, :, None, :] * u).reshape(b, 42)
-            flags = on[:, :, None].expand(b, 2, KEYS).reshape(b, 14)
-            c = torch.cat([line, flags], 1)
-            x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
-        loss = (mse_sum + self.palm_weight * palm_sum) / self.steps
-        return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err))}
+    def window_draw(self, b: int, gen: torch.Generator) -> torch.Tensor | None:
+        return None                      # its C has no phases
+
+    def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, j_rec: torch.Tensor, a: torch.Tensor,
+                     gain: torch.Tensor | None) -> torch.Tensor:
+        b, on = len(c_rec), a[:, 12:14]
+        rel = (palms(j_fed, a[:, :6]) - a[:, 6:12].reshape(b, 2, 3)) * on[..., None]
+        u = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
+        line = (rel[:, :, None, :] * u).reshape(b, 42)
+        flags = on[:, :, None].expand(b, 2, KEYS).reshape(b, 14)
+        return torch.cat([line, flags], 1)
 
 
 def main(argv: list[str] | None = None) -> int:
