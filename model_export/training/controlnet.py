@@ -14,6 +14,13 @@ Loss (eq. 2), on the normalised outputs except the regulariser:
 L_reg compares two differently normalised blocks, so it is measured in metres (the loss
 de-normalises both with the stats it is given) as the mean distance over keys of each predicted
 palm position to its line point. A hand without a contact (mask 0, targets zero) adds nothing.
+
+Shifted contacts (`contact_shift` > 0, training only): each window's contacts move by a random
+offset (uniform, up to `contact_shift` metres per axis, in the root frame) and the recorded palms
+move with them as far as the hand is on its way (its phase): palm + delta * phi. Inputs and targets
+stay consistent (h~ and h+ both lose delta * (1 - phi)), and the plan can only end on the contact
+by reading where the contact is. Without it the plan follows a 10 cm shift of the contact by
+0.3-0.6 of the shift (the palm's own history predicts the rest).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from torch import nn
 from couch_addon.core.features import CONTROLNET_INPUT, CONTROLNET_OUTPUT
 
 NUM_KEYS = 7
+WINDOW_KEYS = 13                             # phi over the 13-key window; the pivot (now) is key 6
 POS = CONTROLNET_OUTPUT.slice("h_future")    # 0:42 of the output
 LINE = CONTROLNET_INPUT.slice("h_line")      # 0:42 of the input
 
@@ -64,10 +72,34 @@ class ControlNetLoss:
 
     def __init__(self, reg_weight: float = 0.1, pos_weight: float = 1.0, phase_weight: float = 1.0,
                  x_mean: torch.Tensor | None = None, x_std: torch.Tensor | None = None,
-                 y_mean: torch.Tensor | None = None, y_std: torch.Tensor | None = None) -> None:
+                 y_mean: torch.Tensor | None = None, y_std: torch.Tensor | None = None,
+                 contact_shift: float = 0.0, shift_probability: float = 0.75, seed: int = 0) -> None:
         self.reg_weight, self.pos_weight, self.phase_weight = reg_weight, pos_weight, phase_weight
         self.stats = [None if s is None else torch.as_tensor(s, dtype=torch.float32) for s in
                       (x_mean, x_std, y_mean, y_std)]
+        self.contact_shift, self.shift_probability = contact_shift, shift_probability
+        self.gen = torch.Generator().manual_seed(seed)
+
+    def shifted(self, x: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x, y (normalised) with each window's contacts moved (see the module docstring)."""
+        x_mean, x_std, y_mean, y_std = self.stats
+        if x_std is None or y_std is None or y_mean is None or x_mean is None:
+            raise ValueError("shifted contacts need the normalisation stats")
+        b, t = x.shape[:2]
+        delta = (2 * torch.rand(b, 1, 2, 1, 3, generator=self.gen) - 1) * self.contact_shift
+        delta = delta * (torch.rand(b, 1, 2, 1, 1, generator=self.gen) < self.shift_probability)
+        phase_x = slice(LINE.stop, LINE.stop + 2 * WINDOW_KEYS)
+        phi_now = self._metres(x, x_mean, x_std, phase_x).view(b, t, 2, WINDOW_KEYS)[..., WINDOW_KEYS // 2]
+        phase_y = slice(POS.stop, POS.stop + 2 * NUM_KEYS)
+        phi_keys = self._metres(y, y_mean, y_std, phase_y).view(b, t, 2, NUM_KEYS)
+        on = mask[..., None, None]                                                   # (B, T, 2, 1, 1)
+        u = torch.linspace(1.0, 0.0, NUM_KEYS)[None, None, None, :, None]
+        line_shift = delta * (1 - phi_now.clamp(0, 1))[..., None, None] * u * on     # (B, T, 2, 7, 3)
+        plan_shift = delta * (1 - phi_keys.clamp(0, 1))[..., None] * on
+        x, y = x.clone(), y.clone()
+        x[..., LINE] -= line_shift.reshape(b, t, -1) / x_std[LINE]
+        y[..., POS] -= plan_shift.reshape(b, t, -1) / y_std[POS]
+        return x, y
 
     def _metres(self, v: torch.Tensor, mean: torch.Tensor | None, std: torch.Tensor | None, sl: slice) -> torch.Tensor:
         v = v[..., sl]
@@ -79,11 +111,13 @@ class ControlNetLoss:
 
     def __call__(self, model: nn.Module, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         x, y = batch["x"], batch["y"]
-        pred, _ = model(x)
         b, t = x.shape[:2]
-        mask = batch["mask"].to(pred.dtype)
+        mask = batch["mask"].to(x.dtype)
         if mask.dim() == 2:
             mask = mask[:, None, :].expand(b, t, 2)
+        if self.contact_shift > 0 and model.training:
+            x, y = self.shifted(x, y, mask)
+        pred, _ = model(x)
         if "valid" in batch:
             mask = mask * batch["valid"].to(pred.dtype)[..., None]
         n_on = mask.sum().clamp_min(1.0)

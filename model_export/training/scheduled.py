@@ -41,6 +41,9 @@ FEET = (JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"])
 KEYS = len(F.CONTROL_OFFSETS)
 PALM_SCALE = 0.05          # m: a palm error of 5 cm costs as much as one unit of normalised MSE
 FLOOR_FEET = 0.10          # m: recorded lower foot below this = standing or walking (grounded)
+# Columns of the aux rows: the dataset's palm offsets 0:6, contacts in the root frame 6:12, active
+# hands 12:14; `fine_tune` appends reach-or-hold flags 14:16 and the recorded hand phases 16:18.
+AUX_ACTIVE, AUX_REACH, AUX_PHASE = slice(12, 14), slice(14, 16), slice(16, 18)
 
 
 def window_starts(x: np.ndarray, y: np.ndarray, steps: int) -> np.ndarray:
@@ -84,10 +87,12 @@ class RolloutLoss:
     """Normalised MSE over a rollout of `steps` frames with the network's own J and C fed back,
     plus the palm term on contact frames."""
 
-    def __init__(self, norm: dict[str, np.ndarray], steps: int, palm_weight: float) -> None:
+    def __init__(self, norm: dict[str, np.ndarray], steps: int, palm_weight: float,
+                 contact_shift: float = 0.0, shift_probability: float = 0.75) -> None:
         t = {k: torch.from_numpy(norm[f"posenet/{k}"]) for k in ("x_mean", "x_std", "y_mean", "y_std")}
         self.xm, self.xs, self.ym, self.ys = t["x_mean"], t["x_std"], t["y_mean"], t["y_std"]
         self.steps, self.palm_weight = steps, palm_weight
+        self.contact_shift, self.shift_probability = contact_shift, shift_probability
 
     def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
                  starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
@@ -103,8 +108,9 @@ class RolloutLoss:
             j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
             j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
             a = aux[idx + 1]
-            reach = a[:, 14:16]                                                # reaching for or holding
-            d = (palms(j_pred, a[:, :6]) - palms(j_rec, a[:, :6])).norm(dim=-1)       # (B, 2)
+            reach = a[:, AUX_REACH]                                            # reaching for or holding
+            target = palms(j_rec, a[:, :6]) + self.palm_shift(a, draw)
+            d = (palms(j_pred, a[:, :6]) - target).norm(dim=-1)                 # (B, 2)
             palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * reach).sum() / reach.sum().clamp(min=1.0)
             palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
             if k + 1 == self.steps:
@@ -121,16 +127,34 @@ class RolloutLoss:
         loss = (mse_sum + self.palm_weight * palm_sum) / self.steps
         return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err))}
 
-    def window_draw(self, b: int, gen: torch.Generator) -> torch.Tensor | None:
-        """Per-window randomness: a gain on the hands' phases (ControlNet's run lower than the data's)."""
-        return 0.75 + 0.3 * torch.rand(b, 2, 1, generator=gen)
+    def window_draw(self, b: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        """Per-window randomness: a gain on the hands' phases (ControlNet's run lower than the
+        data's) and the contacts' shift (B, 2, 3), in the root frame, zero for unshifted windows."""
+        return {"gain": 0.75 + 0.3 * torch.rand(b, 2, 1, generator=gen), "delta": self.contact_delta(b, gen)}
+
+    def contact_delta(self, b: int, gen: torch.Generator) -> torch.Tensor:
+        delta = (2 * torch.rand(b, 2, 3, generator=gen) - 1) * self.contact_shift
+        return delta * (torch.rand(b, 2, 1, generator=gen) < self.shift_probability)
+
+    def palm_shift(self, a: torch.Tensor, draw: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, 2, 3) how far the shifted contacts move the recorded palm: delta times the hand's
+        recorded phase (0 before the reach, 1 on the contact), for hands with a contact."""
+        return draw["delta"] * (a[:, AUX_PHASE] * a[:, AUX_ACTIVE])[..., None]
 
     def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, j_rec: torch.Tensor, a: torch.Tensor,
-                     gain: torch.Tensor | None) -> torch.Tensor:
-        """C of the next frame, rebuilt from the network's own palm (see `rebuilt_control`)."""
+                     draw: dict[str, torch.Tensor]) -> torch.Tensor:
+        """C of the next frame for the shifted contacts, rebuilt from the network's own palm (see
+        `rebuilt_control`): the recorded plan's keys lose delta * (1 - phi), the plan of a palm
+        that ends delta further."""
         b = len(c_rec)
-        c = rebuilt_control(c_rec, palms(j_fed, a[:, :6]), palms(j_rec, a[:, :6]), a[:, 12:14])
-        c[:, 42:] = (c[:, 42:].reshape(b, 2, KEYS) * gain).reshape(b, 14)
+        phi = c_rec[:, 42:].reshape(b, 2, KEYS).clamp(0, 1)
+        on = a[:, AUX_ACTIVE]
+        c_shift = c_rec.clone()
+        plan_shift = draw["delta"][:, :, None, :] * (1 - phi)[..., None] * on[:, :, None, None]
+        c_shift[:, :42] = c_rec[:, :42] - plan_shift.reshape(b, 42)
+        palm_target = palms(j_rec, a[:, :6]) + self.palm_shift(a, draw)
+        c = rebuilt_control(c_shift, palms(j_fed, a[:, :6]), palm_target, on)
+        c[:, 42:] = (c[:, 42:].reshape(b, 2, KEYS) * draw["gain"]).reshape(b, 14)
         return c
 
 
@@ -157,7 +181,7 @@ def keep_control_out_of_dropout(model: torch.nn.Module) -> None:
 
 def contact_windows(aux: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarray:
     """Which windows contain a frame where a hand is on (reaching, holding, releasing)."""
-    on = aux[:, 14:16].any(1).astype(np.int64)
+    on = aux[:, AUX_REACH].any(1).astype(np.int64)
     csum = np.concatenate([[0], np.cumsum(on)])
     return (csum[starts + steps] - csum[starts]) > 0
 
@@ -165,7 +189,8 @@ def contact_windows(aux: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarr
 def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = None, steps: int = 45,
               windows: int = 6000, sequences: int = 450, lr: float = 2e-4, batch: int = 32,
               palm_weight: float = 0.5, contact_oversample: float = 3.0, teacher_weight: float = 0.5,
-              seed: int = 0, tiny: bool = False, control: str = "couch", features: Path | None = None,
+              contact_shift: float = 0.12, seed: int = 0, tiny: bool = False, control: str = "couch",
+              features: Path | None = None,
               log=print) -> Path:
     """Fine-tune BASE's PoseNet on `windows` rollout windows; export OUT/couch_models.npz."""
     torch.manual_seed(seed)
@@ -180,8 +205,8 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     x, y, aux = data["train_posenet_x"], data["train_posenet_y"], data["train_posenet_aux"]
     del data
     # Frames where a hand reaches for, holds or lets go of its contact (its phase in C is on).
-    reach = x[:, C_IN][:, 42:].reshape(len(x), 2, KEYS)[:, :, 0] > 0.02
-    aux = np.concatenate([aux, reach.astype(np.float32)], 1)
+    phi_now = np.clip(x[:, C_IN][:, 42:].reshape(len(x), 2, KEYS)[:, :, 0], 0.0, 1.0)
+    aux = np.concatenate([aux, (phi_now > 0.02).astype(np.float32), phi_now.astype(np.float32)], 1)
     if control == "baseline":
         x[:, C_IN] = F.baseline_control_from_control(x[:, C_IN]).astype(x.dtype)
         # The baseline's C means something else than COUCH's: normalise it by its own statistics.
@@ -205,9 +230,9 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     model = base_models["posenet"]
     keep_control_out_of_dropout(model)
     if control == "baseline":
-        loss_fn = BaselineRolloutLoss(norm, steps, palm_weight)
+        loss_fn = BaselineRolloutLoss(norm, steps, palm_weight, contact_shift)
     else:
-        loss_fn = RolloutLoss(norm, steps, palm_weight)
+        loss_fn = RolloutLoss(norm, steps, palm_weight, contact_shift)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     rng = np.random.default_rng(seed)
     n_batches = max(1, windows // batch)
@@ -258,6 +283,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
                 **{k: v for k, v in norm.items() if k.startswith("posenet/")}}
     summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
                "sequences": sequences, "palm_weight": palm_weight, "teacher_weight": teacher_weight,
+               "contact_shift": contact_shift,
                "seconds": round(time.time() - t0, 1), "control": control,
                "last_rollout_loss": float(np.mean(history["loss"][-25:])),
                "last_palm_cm": float(np.mean(history["palm_cm"][-25:]))}
@@ -271,15 +297,17 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
 
 class BaselineRolloutLoss(RolloutLoss):
     """The NSM+Control baseline trained the same way: its C (the straight line palm -> contact and
-    on/off flags) is rebuilt from its own palm every frame, as the rollout builds it."""
+    on/off flags) is rebuilt from its own palm every frame, as the rollout builds it, towards the
+    same shifted contacts."""
 
-    def window_draw(self, b: int, gen: torch.Generator) -> torch.Tensor | None:
-        return None                      # its C has no phases
+    def window_draw(self, b: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        return {"delta": self.contact_delta(b, gen)}           # its C has no phases to scale
 
     def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, j_rec: torch.Tensor, a: torch.Tensor,
-                     gain: torch.Tensor | None) -> torch.Tensor:
-        b, on = len(c_rec), a[:, 12:14]
-        rel = (palms(j_fed, a[:, :6]) - a[:, 6:12].reshape(b, 2, 3)) * on[..., None]
+                     draw: dict[str, torch.Tensor]) -> torch.Tensor:
+        b, on = len(c_rec), a[:, AUX_ACTIVE]
+        contact = a[:, 6:12].reshape(b, 2, 3) + draw["delta"] * on[..., None]
+        rel = (palms(j_fed, a[:, :6]) - contact) * on[..., None]
         u = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
         line = (rel[:, :, None, :] * u).reshape(b, 42)
         flags = on[:, :, None].expand(b, 2, KEYS).reshape(b, 14)
@@ -298,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=2e-4)
     ap.add_argument("--palm-weight", type=float, default=0.5)
+    ap.add_argument("--contact-shift", type=float, default=0.12,
+                    help="move each window's contacts up to this many metres per axis, the palm target with them")
     ap.add_argument("--control", choices=("couch", "baseline"), default="couch")
     ap.add_argument("--features", default=None, help="a stride-1 features.npz to reuse (model_export.training.dataset)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
@@ -308,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     path = fine_tune(Path(args.capture), Path(args.base), Path(args.out),
                      others=Path(args.others) if args.others else None, steps=args.steps, windows=args.windows,
                      sequences=args.sequences, lr=args.lr, batch=args.batch, palm_weight=args.palm_weight,
+                     contact_shift=args.contact_shift,
                      tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None)
     print(f"exported {path}")
     return 0

@@ -188,6 +188,49 @@ def test_rollout_training_rebuilds_c_as_the_rollout_does(capture: Path, tmp_path
         assert all(np.array_equal(x[k], y[k]) for k in x.files if k != "config/export")
 
 
+def test_rollout_training_shifts_the_contact_the_plan_and_the_palm_target_together() -> None:
+    """With the contacts moved by delta, a palm that follows the shifted target exactly gets C's key 0
+    = the recorded key 0 minus delta (1 - phi), the same at every later key with that key's phase;
+    the palm target moves by delta phi; the baseline's line starts at palm - (contact + delta)."""
+    import torch
+
+    from model_export.training.scheduled import AUX_PHASE, BaselineRolloutLoss, RolloutLoss, palms
+
+    seq = next(generate(i, 3) for i in range(40) if generate(i, 3)["contact_mask"].all())
+    arr = sequence_features(seq, stride=1)
+    x = torch.from_numpy(arr["posenet_x"].astype(np.float64))
+    aux = arr["posenet_aux"].astype(np.float64)
+    c = x[:, F.POSENET_INPUT.slice("C")]
+    phi = np.clip(c[:, 42:].numpy().reshape(len(c), 2, 7), 0, 1)
+    aux = torch.from_numpy(np.concatenate([aux, (phi[:, :, 0] > 0.02), phi[:, :, 0]], 1))
+    on = aux[:, 12:14] > 0.5
+    assert on.any(1).sum() > 20 and (aux[:, AUX_PHASE] > 0.99).any() and ((aux[:, AUX_PHASE] < 0.01) & on).any()
+    n = len(x)
+    norm = {f"posenet/{k}": np.zeros(s) if "mean" in k else np.ones(s) for k, s in
+            (("x_mean", F.POSENET_INPUT.size), ("x_std", F.POSENET_INPUT.size),
+             ("y_mean", F.POSENET_OUTPUT.size), ("y_std", F.POSENET_OUTPUT.size))}
+    loss = RolloutLoss(norm, 4, 1.0, contact_shift=0.1)
+    delta = torch.tensor([[0.1, -0.05, 0.02], [-0.03, 0.08, 0.1]], dtype=torch.float64).expand(n, 2, 3)
+    draw = {"gain": torch.ones(n, 2, 1, dtype=torch.float64), "delta": delta}
+    j = x[:, F.POSENET_INPUT.slice("J")]
+    p_rec = palms(j, aux[:, :6])
+    shift = loss.palm_shift(aux, draw)
+    assert torch.allclose(shift[on], (delta * aux[:, AUX_PHASE, None])[on])
+    assert torch.all(shift[~on] == 0)
+    # A palm exactly on the shifted path: j with the wrists moved by the palm's shift.
+    jj = j.clone().reshape(n, F.NUM_JOINTS, 12)
+    jj[:, [JOINT_INDEX["L_Wrist"], JOINT_INDEX["R_Wrist"]], :3] += shift
+    c_new = loss.next_control(c, jj.reshape(n, -1), j, aux, draw)
+    dk = (c_new - c)[:, :42].reshape(n, 2, 7, 3).numpy()
+    want = -(delta.numpy()[:, :, None, :] * (1 - phi)[..., None])
+    np.testing.assert_allclose(dk[on.numpy()], want[on.numpy()], atol=1e-9)
+    assert np.all(dk[~on.numpy()] == 0.0)
+    base = BaselineRolloutLoss(norm, 4, 1.0, contact_shift=0.1)
+    line = base.next_control(c, j, j, aux, {"delta": delta})[:, :42].reshape(n, 2, 7, 3)
+    contact = aux[:, 6:12].reshape(n, 2, 3) + delta
+    assert torch.allclose(line[:, :, 0][on], (p_rec - contact)[on], atol=1e-9)
+
+
 def test_rollout_training_drops_inputs_but_never_c() -> None:
     """While training, the experts' input dropout drops J and the trajectory but never C; in eval
     mode nothing is dropped."""

@@ -251,6 +251,36 @@ def test_controlnet_loss_masks_hands_without_contact() -> None:
     assert abs(parts["reg"] - 0.3 / 7 / 2) < 1e-4     # one of 7 keys of one of 2 hands
 
 
+def test_controlnet_shifted_contacts_move_line_and_plan_together() -> None:
+    """A hand still at phase 0 sees its line and its whole plan lose the shift (the contact moved,
+    the palm not yet); a hand on its contact (phase 1) moved with it and sees nothing change; a hand
+    without a contact is never touched; evaluation (model.eval()) is never shifted."""
+    torch.manual_seed(0)
+    stats = {"x_mean": torch.zeros(68), "x_std": torch.full((68,), 2.0), "y_mean": torch.zeros(56),
+             "y_std": torch.full((56,), 0.5)}
+    loss_fn = ControlNetLoss(**stats, contact_shift=0.1, shift_probability=1.0)
+    x, y = torch.randn(3, 4, 68), torch.randn(3, 4, 56)
+    x[..., 42:55], y[..., 42:49] = 0.0, 0.0                  # left hand: phase 0 now and at every key
+    x[..., 55:68], y[..., 49:56] = 0.5, 2.0                  # right hand: phase 1 (raw = value x std)
+    mask = torch.tensor([1.0, 1.0]).expand(3, 4, 2).clone()
+    mask[2] = 0.0                                            # window 2: no contacts
+    xs, ys = loss_fn.shifted(x, y, mask)
+    line = ((xs - x)[..., :21] * 2.0).reshape(3, 4, 7, 3)    # metres
+    plan = ((ys - y)[..., :21] * 0.5).reshape(3, 4, 7, 3)
+    delta = -plan[:, 0, 0]                                   # (3, 3): one shift per window and hand
+    assert torch.all(delta[:2].abs() <= 0.1) and torch.all(delta[:2].abs().sum(-1) > 0)
+    u = torch.linspace(1.0, 0.0, 7)
+    assert torch.allclose(line[:2], -delta[:2, None, None, :] * u[None, None, :, None], atol=1e-6)
+    assert torch.allclose(plan[:2], -delta[:2, None, None, :].expand(2, 4, 7, 3), atol=1e-6)
+    assert torch.equal(xs[..., 21:42], x[..., 21:42]) and torch.equal(ys[..., 21:42], y[..., 21:42])
+    assert torch.equal(xs[2], x[2]) and torch.equal(ys[2], y[2])
+    assert torch.equal(xs[..., 42:], x[..., 42:]) and torch.equal(ys[..., 42:], y[..., 42:])
+    model = ControlNet(TINY_CONTROL).eval()
+    a, _ = loss_fn(model, {"x": x, "y": y, "mask": mask})
+    b, _ = ControlNetLoss(**stats)(model, {"x": x, "y": y, "mask": mask})
+    assert torch.equal(a, b)
+
+
 def test_contactnet_loss_ignores_absent_coordinates() -> None:
     torch.manual_seed(0)
     model = ContactNet(TINY_CONTACT).eval()
