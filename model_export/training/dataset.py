@@ -153,24 +153,53 @@ def contactnet_samples(folder: str | Path, mirror: bool = True) -> dict[str, np.
         if entry["contact_type"] == "none":
             continue
         seq = load_sequence(Path(folder) / entry["file"])
-        mask = seq["contact_mask"].astype(bool)
         bounds, field = chair_field(str(seq["chair_id"]), str(folder))
         seat = world_to_chair(seq["sit_target"].astype(np.float64)[None], seq["chair_pose"])[0]
-        box = F.contactnet_box(seat[:2])
-        occ = sensors.chair_occupancy(field, box)
         c = world_to_chair(np.nan_to_num(seq["contact_points"].astype(np.float64)), seq["chair_pose"])
         split = split_of(entry)
-        versions = [(occ, c, mask, bounds)]
-        if mirror and split == "train":   # the chair mirrored about the seat's centre line
-            flip = np.array([-1.0, 1.0, 1.0])
-            flipped = (c[::-1] - [seat[0], 0, 0]) * flip + [seat[0], 0, 0]
-            fb = np.sort((bounds - [seat[0], 0, 0]) * flip + [seat[0], 0, 0], axis=0)
-            versions.append((occ.reshape(8, 8, 8)[::-1].ravel(), flipped, mask[::-1], fb))
-        for o, cc, m, bb in versions:
-            unit = F.contacts_to_unit(cc, box) * m[:, None]
-            out.setdefault(f"{split}_contactnet_condition", []).append(F.contactnet_condition(o, bb, box))
-            out.setdefault(f"{split}_contactnet_contacts", []).append(np.concatenate([unit.ravel(), m]))
+        for cond, contacts in contactnet_rows(field, bounds, seat, c, seq["contact_mask"].astype(bool),
+                                              mirror and split == "train"):
+            out.setdefault(f"{split}_contactnet_condition", []).append(cond)
+            out.setdefault(f"{split}_contactnet_contacts", []).append(contacts)
     return {k: np.stack(v).astype(np.float32) for k, v in out.items()}
+
+
+def contactnet_rows(field: MeshField, bounds: np.ndarray, seat: np.ndarray, contacts: np.ndarray,
+                    mask: np.ndarray, mirror: bool) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(condition, contacts row) for one seat and its contacts (chair frame), and its mirror image
+    about the seat's centre line when `mirror` (for the catalogue's symmetric chairs)."""
+    box = F.contactnet_box(seat[:2])
+    occ = sensors.chair_occupancy(field, box)
+    versions = [(occ, contacts, mask, bounds)]
+    if mirror:
+        flip = np.array([-1.0, 1.0, 1.0])
+        flipped = (contacts[::-1] - [seat[0], 0, 0]) * flip + [seat[0], 0, 0]
+        fb = np.sort((bounds - [seat[0], 0, 0]) * flip + [seat[0], 0, 0], axis=0)
+        versions.append((occ.reshape(8, 8, 8)[::-1].ravel(), flipped, mask[::-1], fb))
+    rows = []
+    for o, cc, m, bb in versions:
+        unit = F.contacts_to_unit(cc, box) * m[:, None]
+        rows.append((F.contactnet_condition(o, bb, box), np.concatenate([unit.ravel(), m])))
+    return rows
+
+
+def new_chair_contactnet_samples(count: int, seed: int = 0, progress: bool = False) -> dict[str, np.ndarray]:
+    """ContactNet training rows from `count` chairs the capture never used
+    (`model_export.data.synth.contacts`), mirrored; samples where no hand reaches are skipped."""
+    from model_export.data.synth.contacts import contact_sample
+
+    conds, rows = [], []
+    for k in tqdm(range(count), desc="contact samples", disable=not progress):
+        s = contact_sample(k, seed)
+        if not s.mask.any():
+            continue
+        v, f, _ = s.chair.mesh()
+        for cond, row in contactnet_rows(MeshField(v, f, build_grid=False), s.chair.bounds(), s.seat,
+                                         s.contacts, s.mask, mirror=True):
+            conds.append(cond)
+            rows.append(row)
+    return {"train_contactnet_condition": np.stack(conds).astype(np.float32),
+            "train_contactnet_contacts": np.stack(rows).astype(np.float32)}
 
 
 def split_of(entry: dict[str, Any]) -> str:

@@ -27,7 +27,7 @@ import torch
 from couch_addon.core import features as F
 from model_export.training.contactnet import ContactNetLoss
 from model_export.training.controlnet import ControlNetLoss
-from model_export.training.dataset import build, contactnet_samples
+from model_export.training.dataset import build, contactnet_samples, new_chair_contactnet_samples
 from model_export.training.export import export_models, load_networks, make_model
 from model_export.training.posenet import posenet_loss
 from model_export.training.trainer import fit
@@ -145,6 +145,18 @@ def noisy_j_loss(sigma: float) -> Any:
     return loss
 
 
+def contactnet_new_chairs(out: Path, count: int, seed: int) -> dict[str, np.ndarray]:
+    """ContactNet rows from `count` new chairs, cached in OUT (a resumed run reads them back)."""
+    path = out / f"contactnet_new_chairs_{count}_{seed}.npz"
+    if path.exists():
+        with np.load(path) as f:
+            return {k: f[k] for k in f.files}
+    out.mkdir(parents=True, exist_ok=True)
+    rows = new_chair_contactnet_samples(count, seed, progress=True)
+    np.savez(path, **rows)
+    return rows
+
+
 def train_one(net: str, data: dict[str, np.ndarray], out: Path, *, tiny: bool, seed: int,
               overrides: dict[str, Any], progress: bool = True, init: Path | None = None,
               j_noise: float = 0.0, contact_shift: float = 0.0) -> dict[str, Any]:
@@ -232,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--init", default=None,
                     help="start from this <net>.final.pt or model file (fine-tuning; one network)")
     ap.add_argument("--j-noise", type=float, default=0.0, help="PoseNet: noise on the J input while training")
+    ap.add_argument("--new-chairs", type=int, default=0,
+                    help="ContactNet: also learn from contacts on this many chairs the capture never used")
     ap.add_argument("--contact-shift", type=float, default=0.15,
                     help="ControlNet: move each window's contacts up to this many metres (0: off)")
     ap.add_argument("--tiny", action="store_true", help="small networks, few epochs")
@@ -256,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
         data = to_baseline(data)
     if "contactnet" in nets:
         data.update(contactnet_samples(args.capture))
+        if args.new_chairs:
+            extra = contactnet_new_chairs(out, args.new_chairs, args.seed)
+            for k, v in extra.items():
+                data[k] = np.concatenate([data[k], v])
     if args.real:
         real: dict[str, np.ndarray] = {}
         if set(nets) - {"contactnet"}:

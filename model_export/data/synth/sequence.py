@@ -103,17 +103,10 @@ def valid_contact_types(chair: Chair, spot_x: float) -> list[str]:
     return types
 
 
-def make_plan(index: int, seed: int) -> Plan:
-    group = index // VARIANTS
-    rng = np.random.default_rng(np.random.SeedSequence([seed, group]))
-    contact_rng = np.random.default_rng(np.random.SeedSequence([seed, index, 1]))
-    subject = SUBJECTS[group % len(SUBJECTS)]
-    split = "heldout" if rng.random() < HELDOUT_FRACTION else "train"
-    chairs = _chairs(split)
-    chair = chairs[int(rng.integers(len(chairs)))]
-    spot_x = float(rng.choice(chair.sit_spots_x()))
+def draw_contact_type(chair: Chair, spot_x: float, subject: Subject, rng: np.random.Generator) -> str:
+    """A contact type the sitter can reach, by the subject's habits: one-handed types by hand
+    bias, two-handed ones by two_hand_rate."""
     types = valid_contact_types(chair, spot_x)
-    # Prefer the subject's habits: one-handed types by hand bias, two-handed by two_hand_rate.
     weights = []
     for t in types:
         if t == "none":
@@ -125,7 +118,19 @@ def make_plan(index: int, seed: int) -> Plan:
         else:
             weights.append(1 - subject.hand_bias)
     weights_a = np.array(weights) / np.sum(weights)
-    contact_type = str(types[int(contact_rng.choice(len(types), p=weights_a))])
+    return str(types[int(rng.choice(len(types), p=weights_a))])
+
+
+def make_plan(index: int, seed: int) -> Plan:
+    group = index // VARIANTS
+    rng = np.random.default_rng(np.random.SeedSequence([seed, group]))
+    contact_rng = np.random.default_rng(np.random.SeedSequence([seed, index, 1]))
+    subject = SUBJECTS[group % len(SUBJECTS)]
+    split = "heldout" if rng.random() < HELDOUT_FRACTION else "train"
+    chairs = _chairs(split)
+    chair = chairs[int(rng.integers(len(chairs)))]
+    spot_x = float(rng.choice(chair.sit_spots_x()))
+    contact_type = draw_contact_type(chair, spot_x, subject, contact_rng)
     style = str(SEATED_STYLES[int(rng.integers(len(SEATED_STYLES)))])
     stands_up = bool(rng.random() < STAND_UP_RATE)
     pose = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), 0.0, rng.uniform(-np.pi, np.pi)])

@@ -13,7 +13,7 @@ from couch_addon.core import features as F
 from couch_addon.core.nets import load_models
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
-from model_export.training.dataset import contactnet_samples, sequence_features
+from model_export.training.dataset import contactnet_samples, new_chair_contactnet_samples, sequence_features
 from model_export.training.train import main as train_main
 from model_export.training.train import make_model
 
@@ -63,6 +63,33 @@ def test_contactnet_samples_are_box_relative_and_mirrored(capture: Path) -> None
     # Mirrored pairs: the second of each pair swaps hands and flips x within the (symmetric) box.
     a, b = c[0::2], c[1::2]
     np.testing.assert_array_equal(a[:, 6:], b[:, 6:][:, ::-1])
+
+
+def test_contacts_on_new_chairs_are_on_the_surface_beside_the_sitter_and_in_reach() -> None:
+    """ContactNet's extra samples: new chairs (none from either catalogue), every contact on the
+    chair's surface, the left hand's on the sitter's left (+x) of the seat, the right's on the right,
+    within the arm's reach of the seated shoulder, and the contact types about as often empty as
+    in the capture (11 %)."""
+    from couch_addon.core.procedural_chairs import catalogue
+    from model_export.data.synth.contacts import contact_sample
+    from model_export.data.synth.sequence import HOLD_REACH
+
+    known = {c.chair_id for split in ("train", "heldout") for c in catalogue(split)}
+    samples = [contact_sample(k, 3) for k in range(60)]
+    assert not {s.chair.chair_id for s in samples} & known
+    assert len({round(float(s.chair.spec.seat_height), 4) for s in samples}) > 40     # new shapes
+    none = np.mean([not s.mask.any() for s in samples])
+    assert 0.02 <= none <= 0.25
+    for s in samples:
+        for side in np.flatnonzero(s.mask):
+            p = s.contacts[side]
+            assert abs(float(s.chair.sdf(p[None])[0])) < 0.01
+            assert (p[0] - s.seat[0]) * (1 if side == 0 else -1) > 0.05
+            assert np.linalg.norm(p - s.seat) < HOLD_REACH * 1.2
+    rows = new_chair_contactnet_samples(8, 3)
+    assert len(rows["train_contactnet_condition"]) == 2 * sum(contact_sample(k, 3).mask.any() for k in range(8))
+    c = rows["train_contactnet_contacts"]
+    np.testing.assert_array_equal(c[0::2, 6:], c[1::2, 6:][:, ::-1])                  # mirrored pairs
 
 
 def test_train_cli_tiny_end_to_end(capture: Path, tmp_path: Path) -> None:
