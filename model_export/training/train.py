@@ -145,14 +145,14 @@ def noisy_j_loss(sigma: float) -> Any:
     return loss
 
 
-def contactnet_new_chairs(out: Path, count: int, seed: int) -> dict[str, np.ndarray]:
+def contactnet_new_chairs(out: Path, count: int, seed: int, progress: bool = True) -> dict[str, np.ndarray]:
     """ContactNet rows from `count` new chairs, cached in OUT (a resumed run reads them back)."""
     path = out / f"contactnet_new_chairs_{count}_{seed}.npz"
     if path.exists():
         with np.load(path) as f:
             return {k: f[k] for k in f.files}
     out.mkdir(parents=True, exist_ok=True)
-    rows = new_chair_contactnet_samples(count, seed, progress=True)
+    rows = new_chair_contactnet_samples(count, seed, progress=progress)
     np.savez(path, **rows)
     return rows
 
@@ -271,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     if "contactnet" in nets:
         data.update(contactnet_samples(args.capture))
         if args.new_chairs:
-            extra = contactnet_new_chairs(out, args.new_chairs, args.seed)
+            extra = contactnet_new_chairs(out, args.new_chairs, args.seed, not args.no_progress)
             for k, v in extra.items():
                 data[k] = np.concatenate([data[k], v])
     if args.real:
