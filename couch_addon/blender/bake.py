@@ -36,6 +36,13 @@ present descendant (L_j = G_ancestor^T G_j). The pelvis keys (rotation and locat
 `Bone.convert_local_to_pose`, so a parent bone above the pelvis (a `root` bone, at rest or posed
 but not animated) and the bone's Local Location option are honoured. Bones between mapped bones
 other than the pelvis's parent must stay at rest.
+
+Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
+(LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
+`distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
+within the angle and the pelvis within the distance of the full bake at every frame. Bezier keys
+start from the linear reduction and get keys back where Blender's own evaluation of the curve
+(`FCurve.evaluate`) leaves the bound, until no frame does.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
 from mathutils import Euler, Matrix, Quaternion
 
+from ..core.key_reduction import channel_tolerance, keep_constant, keep_linear
 from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
 from .rig import find_rig, rest_frame, world_rotation_scale
 
@@ -53,6 +61,9 @@ TAKE_RIG_PROPERTY = "couch_take_rig"      # on a take: the name of the armature 
 TAKE_INFO_PROPERTY = "couch_take_info"    # on a take: what made it (chair, seed, style, seconds, fps)
 REPLACED_PROPERTY = "couch_replaced_on"   # on a user's action a bake replaced: the armature's name
 _EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+INTERPOLATIONS = ("LINEAR", "BEZIER", "CONSTANT")
+_INTERPOLATION_VALUE = {"CONSTANT": 0, "LINEAR": 1, "BEZIER": 2}   # Keyframe.interpolation's enum values
+_AUTO_CLAMPED = 4                                                  # Keyframe.handle_*_type AUTO_CLAMPED
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:
@@ -116,16 +127,87 @@ def _pelvis_keys(arm: bpy.types.Object, name: str, rot_arm: np.ndarray, pos_arm:
     return quats, locs
 
 
+def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str) -> None:
+    """Replace the curve's keys by (x, y) with one interpolation (Bezier: auto-clamped handles)."""
+    pts = fc.keyframe_points
+    pts.clear()
+    n = len(x)
+    pts.add(n)
+    co = np.empty(2 * n)
+    co[0::2], co[1::2] = x, y
+    pts.foreach_set("co", co)
+    pts.foreach_set("interpolation", np.full(n, _INTERPOLATION_VALUE[interpolation], dtype=np.int32))
+    if interpolation == "BEZIER":
+        pts.foreach_set("handle_left_type", np.full(n, _AUTO_CLAMPED, dtype=np.int32))
+        pts.foreach_set("handle_right_type", np.full(n, _AUTO_CLAMPED, dtype=np.int32))
+    fc.update()
+
+
+def _reduce_curve(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str, tolerance: float) -> int:
+    """Key (x, y) on `fc` with as few keys as keep it within `tolerance` of every sample; returns the count."""
+    if tolerance <= 0 or len(x) < 3:
+        _write_keys(fc, x, y, interpolation)
+        return len(x)
+    keep = keep_constant(y, tolerance) if interpolation == "CONSTANT" else keep_linear(x, y, tolerance)
+    _write_keys(fc, x[keep], y[keep], interpolation)
+    if interpolation != "BEZIER":
+        return int(keep.sum())
+    while True:   # Bezier handles overshoot where a linear segment was enough: put keys back there
+        err = np.abs(np.array([fc.evaluate(f) for f in x]) - y)
+        bad = err > tolerance
+        if not bad.any():
+            return int(keep.sum())
+        segment = np.searchsorted(np.flatnonzero(keep), np.arange(len(x)), side="right")
+        for seg in np.unique(segment[bad]):
+            inside = np.flatnonzero(bad & (segment == seg))
+            keep[inside[np.argmax(err[inside])]] = True
+        _write_keys(fc, x[keep], y[keep], interpolation)
+
+
+def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
+    co = np.empty(2 * len(fc.keyframe_points))
+    fc.keyframe_points.foreach_get("co", co)
+    return co[0::2].copy(), co[1::2].copy()
+
+
+def action_fcurves(action: bpy.types.Action) -> list[bpy.types.FCurve]:
+    """Every F-curve of a slotted action (all layers, strips and channelbags)."""
+    return [fc for layer in action.layers for strip in layer.strips for bag in strip.channelbags
+            for fc in bag.fcurves]
+
+
+def edit_curves(action: bpy.types.Action, interpolation: str = "LINEAR", angle_tolerance: float = 0.0,
+                distance_tolerance: float = 0.0, scale: float = 1.0) -> tuple[int, int]:
+    """Give every pose F-curve of `action` the `interpolation` and, with a tolerance above 0, only the
+    keys needed to stay within it of its present keys (rotations within `angle_tolerance` radians per
+    bone, locations within `distance_tolerance` m in the world for an armature of world `scale`).
+    Returns (keys kept, keys before). Run it on a full bake: the bound is relative to its keys."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
+    kept = total = 0
+    for fc in action_fcurves(action):
+        x, y = _curve_keys(fc)
+        tol = channel_tolerance(fc.data_path.rpartition(".")[2], angle_tolerance, distance_tolerance, scale)
+        total += len(x)
+        kept += _reduce_curve(fc, x, y, interpolation, tol)
+    return kept, total
+
+
 def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarray, frame_start: int = 1,
                 name: str = "COUCH_bake", bone_names: list[str | None] | None = None,
-                info: str = "", rest_fix: np.ndarray | None = None) -> bpy.types.Action:
+                info: str = "", rest_fix: np.ndarray | None = None, interpolation: str = "LINEAR",
+                angle_tolerance: float = 0.0, distance_tolerance: float = 0.0) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
     `bone_names` gives the bone per SMPL joint (None: the rig has none, skipped); by default
     `find_rig(arm).bone_names`. Synthesise for `find_rig(arm).body` so the rig's joints land where
     the motion puts them. `rest_fix` ((24, 3, 3), `find_rig(arm).rest_fix` for non-SMPL humanoids)
-    turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`)."""
+    turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`).
+    `interpolation` and the tolerances (radians, metres; 0: a key on every frame) as in `edit_curves`;
+    the action's ``couch_keys`` holds (keys kept, keys of the full bake)."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
     n_joints = local.shape[1]
     if bone_names is None:
@@ -139,7 +221,7 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     if names[0] is None:
         raise KeyError(f"armature {arm.name!r}: no pelvis bone given")
     t = len(local)
-    w_rot, _ = world_rotation_scale(arm)
+    w_rot, w_scale = world_rotation_scale(arm)
     c = rest_frame(arm, names + [None] * (len(JOINT_NAMES) - n_joints))
     present = [j for j, n in enumerate(names) if n is not None]
     rest_rot = np.array([np.array(arm.data.bones[names[j]].matrix_local)[:3, :3] for j in present])
@@ -178,22 +260,23 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     arm.animation_data.action_slot = slot
     bag = action_ensure_channelbag_for_slot(action, slot)
     frames = np.arange(frame_start, frame_start + t, dtype=np.float64)
+    counts = [0, 0]
 
     def key(path: str, values: np.ndarray, group: str) -> None:
+        tol = channel_tolerance(path.rpartition(".")[2], angle_tolerance, distance_tolerance, w_scale)
         for i in range(values.shape[1]):
             fc = bag.fcurves.new(path, index=i, group_name=group)
-            fc.keyframe_points.add(t)
-            co = np.empty(2 * t)
-            co[0::2], co[1::2] = frames, values[:, i]
-            fc.keyframe_points.foreach_set("co", co)
-            fc.keyframe_points.foreach_set("interpolation", np.full(t, 1, dtype=np.int32))  # LINEAR
-            fc.update()
+            # The values as the F-curve stores them (float32): the bound is against what a full bake keys.
+            y = values[:, i].astype(np.float32).astype(np.float64)
+            counts[0] += _reduce_curve(fc, frames, y, interpolation, tol)
+            counts[1] += t
 
     for k, j in enumerate(present):
         n = names[j]
         path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, quats[:, k])
         key(f'pose.bones["{n}"].{path}', values, n)
     key(f'pose.bones["{names[0]}"].location', root_loc, names[0])
+    action["couch_keys"] = counts
     scene = bpy.context.scene
     scene.frame_end = max(scene.frame_end, frame_start + t - 1)
     return action

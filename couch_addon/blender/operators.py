@@ -24,6 +24,7 @@ from typing import Any
 
 import bpy
 import numpy as np
+from bpy.app.translations import pgettext_rpt as rpt_
 from bpy.props import BoolProperty
 from mathutils import Matrix, Vector
 
@@ -530,6 +531,21 @@ class _Progress:
             self.workspace.status_text_set(None)
 
 
+def curve_options(s: Any) -> dict[str, Any]:
+    """The bake's curve settings (interpolation, and key reduction's tolerances when it is on)."""
+    on = bool(s.key_reduce)
+    return {"interpolation": str(s.key_interpolation),
+            "angle_tolerance": float(s.key_angle_tolerance) if on else 0.0,
+            "distance_tolerance": float(s.key_distance_tolerance) if on else 0.0}
+
+
+def _keys_note(actions: list[bpy.types.Action]) -> str:
+    """", 12% of the keys kept" after a reduced bake (nothing when every key was kept)."""
+    kept = sum(int(a.get("couch_keys", (0, 0))[0]) for a in actions)
+    total = sum(int(a.get("couch_keys", (0, 0))[1]) for a in actions)
+    return rpt_(", {:.0f}% of the keys kept").format(100.0 * kept / total) if total and kept < total else ""
+
+
 def scene_fps(scene: bpy.types.Scene) -> float:
     """The frame rate the scene plays at (fps / fps_base: 29.97 for NTSC), which the bake keys at."""
     return float(scene.render.fps) / float(scene.render.fps_base or 1.0)
@@ -578,14 +594,14 @@ class COUCH_OT_bake(_Operator):
         action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
                              name=f"COUCH_{chair.name}_{s.seed}", bone_names=names, rest_fix=rest_fix,
                              info=f"{chair.name}, seed {s.seed}, {s.style}, {float(s.seconds):g} s at {fps:g} fps"
-                                  f"{', stand up' if s.stand_up else ''}")
+                                  f"{', stand up' if s.stand_up else ''}", **curve_options(s))
         first, last = int(s.frame_start), int(s.frame_start) + len(pelvis) - 1
         scene.frame_start = min(scene.frame_start, first)
         scene.frame_end = max(scene.frame_end, last)
         s.armature = arm
         seconds = time.perf_counter() - t0
         self.report({"INFO"}, f"Baked {len(pelvis)} frames in {seconds:.1f} s onto '{arm.name}' "
-                              f"(action '{action.name}', frames {first}-{last} at {fps:g} fps)")
+                              f"(action '{action.name}', frames {first}-{last} at {fps:g} fps{_keys_note([action])})")
         seated = int(motion.events[1])
         if seated < 0 or seated >= motion.frames:
             need = (seated if seated >= 0 else motion.frames * 2) / motion.fps + 1.0
@@ -706,7 +722,7 @@ class COUCH_OT_bake_variants(_Operator):
                                        name=f"COUCH_{chair.name}_{s.seed}_v{k}", bone_names=names, rest_fix=rest_fix,
                                        info=f"{chair.name}, seed {s.seed}, variant {k}: {label}, {st}, "
                                             f"{float(s.seconds):g} s at {fps:g} fps"
-                                            f"{', stand up' if s.stand_up else ''}"))
+                                            f"{', stand up' if s.stand_up else ''}", **curve_options(s)))
         use_take(arm, actions[0])
         last = int(s.frame_start) + len(pelvis) - 1
         scene.frame_start = min(scene.frame_start, int(s.frame_start))
@@ -721,7 +737,8 @@ class COUCH_OT_bake_variants(_Operator):
         for a in actions:
             a["couch_sheet"] = image.name
         self.report({"INFO"}, f"Baked {count} takes in {time.perf_counter() - t0:.1f} s onto '{arm.name}' "
-                              f"({actions[0].name} .. {actions[-1].name}); contact sheet '{image.name}' at {path} "
+                              f"({actions[0].name} .. {actions[-1].name}{_keys_note(actions)}); "
+                              f"contact sheet '{image.name}' at {path} "
                               "(cells left to right, top to bottom, in take order)")
         return {"FINISHED"}
 

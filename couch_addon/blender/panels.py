@@ -171,6 +171,13 @@ class VIEW3D_PT_couch_options(_SubPanel, bpy.types.Panel):
         row = layout.row()
         row.prop(s, "stand_up")
         row.prop(s, "contact_lock")
+        col = layout.column(heading="Keys")
+        col.prop(s, "key_interpolation")
+        col.prop(s, "key_reduce")
+        sub = col.column(align=True)
+        sub.active = s.key_reduce
+        sub.prop(s, "key_angle_tolerance")
+        sub.prop(s, "key_distance_tolerance")
         path = weights_path(context)
         if path != DEFAULT_WEIGHTS:
             _hint(layout, f"Weights: {path.name} (from the preferences)")

@@ -167,6 +167,23 @@ class CouchSettings(bpy.types.PropertyGroup):
         name="Contact sheet", default="//couch_variants.png", subtype="FILE_PATH",
         description="Where Bake variants writes the contact sheet PNG (// = next to the .blend file; an unsaved "
                     "file uses the temp folder)")
+    key_interpolation: EnumProperty(
+        name="Interpolation", default="LINEAR",
+        items=[("LINEAR", "Linear", "Straight lines between keys (a key on every frame reproduces the synthesis)"),
+               ("BEZIER", "Bezier", "Smooth curves with auto-clamped handles, easiest to edit by hand"),
+               ("CONSTANT", "Constant", "Stepped keys (blocking): each key holds until the next")],
+        description="Interpolation of the baked keys")
+    key_reduce: BoolProperty(
+        name="Reduce keys", default=False,
+        description="Keep only the keys needed to stay within the tolerances below of the full bake (easier to "
+                    "edit); off: a key on every frame")
+    key_angle_tolerance: FloatProperty(
+        name="Rotation tolerance", default=0.0017453292519943296, min=0.0, max=0.17453292519943295,
+        subtype="ANGLE", precision=2, step=1,
+        description="With Reduce keys: how far any bone's rotation may move from the full bake, at any frame")
+    key_distance_tolerance: FloatProperty(
+        name="Distance tolerance", default=0.001, min=0.0, max=0.1, unit="LENGTH", subtype="DISTANCE",
+        precision=4, description="With Reduce keys: how far the pelvis may move from the full bake, at any frame")
     heatmap_samples: IntProperty(
         name="Heatmap samples", default=256, min=1, max=4096,
         description="ContactNet samples the contact heatmap is made of")

@@ -1,0 +1,116 @@
+"""Editable curves in the real bpy module: the interpolation the animator chooses, and key reduction
+whose pose stays within its bound of the full bake at every frame (Blender's evaluated pose)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from tests.couch_addon.blender.test_studio import ready_scene  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("addon")
+ANGLE, DISTANCE = math.radians(0.1), 0.001
+
+
+def pose_at_every_frame(arm: bpy.types.Object, action: bpy.types.Action) -> tuple[np.ndarray, np.ndarray]:
+    """Every bone's basis matrix (F, B, 4, 4) and world head (F, B, 3) at each frame the action keys."""
+    from couch_addon.blender.bake import use_take
+
+    use_take(arm, action)
+    first, last = (int(round(f)) for f in action.frame_range)
+    basis, heads = [], []
+    m = np.array(arm.matrix_world)
+    for f in range(first, last + 1):
+        bpy.context.scene.frame_set(f)
+        basis.append([np.array(pb.matrix_basis) for pb in arm.pose.bones])
+        heads.append([np.array(pb.head) @ m[:3, :3].T + m[:3, 3] for pb in arm.pose.bones])
+    return np.array(basis), np.array(heads)
+
+
+def rotation_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (radians) between the rotations of matrices (..., 4, 4)."""
+    r = np.swapaxes(a[..., :3, :3], -1, -2) @ b[..., :3, :3]
+    cos = (np.trace(r, axis1=-2, axis2=-1) - 1) / 2
+    sin = np.linalg.norm(np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0],
+                                   r[..., 1, 0] - r[..., 0, 1]], -1), axis=-1) / 2
+    return np.arctan2(sin, cos)
+
+
+def keys_and_interpolations(action: bpy.types.Action) -> tuple[int, set[str]]:
+    from couch_addon.blender.bake import action_fcurves
+
+    curves = action_fcurves(action)
+    return sum(len(fc.keyframe_points) for fc in curves), {k.interpolation for fc in curves
+                                                           for k in fc.keyframe_points}
+
+
+def test_reduced_keys_stay_within_the_bound_at_every_frame(addon: Any) -> None:
+    """A 16 s bake (480 frames at 30 fps) on a rig with quaternion, Euler and axis-angle bones."""
+    from couch_addon.blender.bake import edit_curves
+
+    s = addon
+    ready_scene(s, seconds=16.0)
+    assert bpy.ops.couch.create_body() == {"FINISHED"}
+    arm = s.armature
+    arm.pose.bones["L_Shoulder"].rotation_mode = "XYZ"
+    arm.pose.bones["R_Elbow"].rotation_mode = "AXIS_ANGLE"
+    assert bpy.ops.couch.bake() == {"FINISHED"}
+    full = arm.animation_data.action
+    n_keys, modes = keys_and_interpolations(full)
+    assert modes == {"LINEAR"} and tuple(full["couch_keys"]) == (n_keys, n_keys)
+    frames = int(round(full.frame_range[1] - full.frame_range[0])) + 1
+    assert frames == 480
+    pelvis = [pb.name for pb in arm.pose.bones].index("Pelvis")
+
+    kept = {}
+    for interpolation in ("LINEAR", "BEZIER", "CONSTANT"):
+        reference = full.copy()
+        assert edit_curves(reference, interpolation) == (n_keys, n_keys)      # no tolerance: every key
+        ref_basis, ref_heads = pose_at_every_frame(arm, reference)
+        reduced = full.copy()
+        k, total = edit_curves(reduced, interpolation, ANGLE, DISTANCE)
+        assert tuple(reduced.frame_range) == tuple(full.frame_range)          # the take keeps its length
+        assert total == n_keys and keys_and_interpolations(reduced) == (k, {interpolation})
+        basis, heads = pose_at_every_frame(arm, reduced)
+        rot = rotation_error(basis, ref_basis)
+        loc = np.linalg.norm(basis[:, pelvis, :3, 3] - ref_basis[:, pelvis, :3, 3], axis=-1)
+        drift = np.linalg.norm(heads - ref_heads, axis=-1)
+        kept[interpolation] = k / total
+        print(f"{interpolation}: {k}/{total} keys kept ({100 * k / total:.1f}%), worst bone rotation "
+              f"{math.degrees(rot.max()):.4f} deg, pelvis {loc.max() * 1000:.3f} mm, joint drift "
+              f"{drift.max() * 1000:.2f} mm")
+        assert rot.max() <= ANGLE * 1.001, (interpolation, math.degrees(rot.max()))
+        assert loc.max() <= DISTANCE * 1.001, (interpolation, loc.max())
+        assert drift.max() < 0.02      # errors add up along a chain: 0.1 deg per joint, a few mm at the hands
+    assert kept["LINEAR"] < 0.35 and kept["BEZIER"] < 0.35, kept
+    # Without reduction a Bezier or stepped take plays the full bake's pose on every frame.
+    ref_basis, _ = pose_at_every_frame(arm, full)
+    stepped = full.copy()
+    edit_curves(stepped, "CONSTANT")
+    np.testing.assert_allclose(pose_at_every_frame(arm, stepped)[0], ref_basis, atol=1e-5)
+
+
+def test_bake_uses_the_chosen_interpolation_and_reduction(addon: Any) -> None:
+    from couch_addon.blender import operators as ops
+    from couch_addon.blender.bake import edit_curves
+    from tests.couch_addon.blender.test_addon_errors import _call
+
+    s = addon
+    ready_scene(s, seconds=3.0)
+    assert (s.key_interpolation, s.key_reduce) == ("LINEAR", False)
+    assert abs(s.key_angle_tolerance - ANGLE) < 1e-9 and s.key_distance_tolerance == pytest.approx(DISTANCE)
+    s.key_interpolation, s.key_reduce = "BEZIER", True
+    result, reports = _call(ops.COUCH_OT_bake)
+    assert result == {"FINISHED"}, reports
+    action = s.armature.animation_data.action
+    n, modes = keys_and_interpolations(action)
+    kept, total = action["couch_keys"]
+    assert modes == {"BEZIER"} and n == kept < total
+    assert f"{100 * kept / total:.0f}% of the keys kept" in reports[0][1], reports
+    with pytest.raises(ValueError, match="interpolation"):
+        edit_curves(action, "SMOOTH")
