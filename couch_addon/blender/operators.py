@@ -56,21 +56,14 @@ def settings(context: bpy.types.Context) -> Any:
     return context.scene.couch
 
 
-def chair_world_mesh(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> tuple[np.ndarray, np.ndarray]:
-    """World-space vertices (N, 3) and triangles (M, 3) of an object's evaluated mesh (modifiers,
-    unapplied rotation/scale and parents included). Nothing is added to bpy.data."""
-    ob = obj.evaluated_get(depsgraph)
-    me = ob.to_mesh()
-    try:
-        me.calc_loop_triangles()
-        co = np.empty(len(me.vertices) * 3)
-        me.vertices.foreach_get("co", co)
-        tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int32)
-        me.loop_triangles.foreach_get("vertices", tris)
-    finally:
-        ob.to_mesh_clear()
-    m = np.array(ob.matrix_world)
-    return co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3], tris.reshape(-1, 3).astype(np.int64)
+def chair_world_mesh(chair: bpy.types.Object | bpy.types.Collection, depsgraph: bpy.types.Depsgraph
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """World-space vertices (N, 3) and triangles (M, 3) of the chair's evaluated meshes joined
+    (an object with its children and instanced collections, or a collection; modifiers, unapplied
+    rotation/scale and parents included). Nothing is added to bpy.data."""
+    from .chair_source import mesh_parts, world_mesh
+
+    return world_mesh(mesh_parts(chair), depsgraph)
 
 
 def heading_of_object(obj: bpy.types.Object) -> float:
@@ -88,35 +81,60 @@ def _location(obj: bpy.types.Object) -> np.ndarray:
     return np.array(obj.matrix_world.translation)
 
 
-def _alive(obj: bpy.types.Object | None) -> bpy.types.Object | None:
-    """The object if it still exists in the file (a pointer can outlive a deleted object)."""
-    if obj is None:
+def _alive(idb: Any) -> Any:
+    """The object (or collection) if it still exists in the file (a pointer can outlive a deleted one)."""
+    if idb is None:
         return None
     try:
-        return obj if obj.name in bpy.data.objects and bpy.data.objects[obj.name] == obj else None
+        data = bpy.data.collections if isinstance(idb, bpy.types.Collection) else bpy.data.objects
+        return idb if idb.name in data and data[idb.name] == idb else None
     except ReferenceError:
         return None
 
 
-def _chair(s: Any) -> bpy.types.Object:
-    chair = _alive(s.chair)
+def chair_owner(s: Any) -> bpy.types.Object | bpy.types.Collection | None:
+    """What the user picked as the chair: the chair collection when one is set, else the chair object."""
+    return _alive(s.chair_collection) or _alive(s.chair)
+
+
+def chair_key(chair: bpy.types.Object | bpy.types.Collection) -> str:
+    """The name the markers record for their chair (a collection's is prefixed, objects' are plain)."""
+    return f"collection:{chair.name}" if isinstance(chair, bpy.types.Collection) else chair.name
+
+
+def _chair(s: Any) -> bpy.types.Object | bpy.types.Collection:
+    """The chosen chair, checked to hold at least one mesh. Raises UserError."""
+    from .chair_source import mesh_parts
+
+    chair = chair_owner(s)
     if chair is None:
-        raise UserError("No chair: pick the chair's mesh object in COUCH > Chair.")
-    if chair.type != "MESH":
-        raise UserError(f"'{chair.name}' is a {chair.type.lower()}, not a mesh: pick the chair's mesh object in "
-                        "COUCH > Chair (or convert it: Object > Convert > Mesh).")
-    return chair
+        raise UserError(rpt_("No chair: pick the chair in COUCH > Chair (a mesh, an empty with the chair's parts or "
+                             "its collection instanced, or a collection)."))
+    if mesh_parts(chair):
+        return chair
+    if isinstance(chair, bpy.types.Collection):
+        raise UserError(rpt_("The collection '{}' holds no mesh that renders: pick the collection the chair's meshes "
+                             "are in.").format(chair.name))
+    if chair.type == "EMPTY":
+        raise UserError(rpt_("'{}' is an empty with no mesh under it (no mesh children, no instanced collection "
+                             "with meshes): pick the chair's mesh, its parent empty or its collection "
+                             "instance.").format(chair.name))
+    kind = chair.type.lower() if chair.type != "MESH" else "mesh hidden from renders"
+    raise UserError(rpt_("'{}' is a {}, not a mesh: pick the chair's mesh object in COUCH > Chair (or convert it: "
+                         "Object > Convert > Mesh).").format(chair.name, kind))
 
 
-def markers_for(s: Any, chair: bpy.types.Object) -> tuple[bpy.types.Object | None, bpy.types.Object | None]:
+def markers_for(s: Any, chair: bpy.types.Object | bpy.types.Collection | None
+                ) -> tuple[bpy.types.Object | None, bpy.types.Object | None]:
     """The seat marker and front arrow when both exist and were made for this chair."""
     seat, front = _alive(s.seat_marker), _alive(s.front_marker)
-    if seat is None or front is None or seat.get(CHAIR_KEY) != chair.name:
+    if chair is None or seat is None or front is None or seat.get(CHAIR_KEY) != chair_key(chair):
         return None, None
     return seat, front
 
 
-def read_chair(context: bpy.types.Context, use_markers: bool = True) -> tuple[bpy.types.Object, ChairEstimate]:
+def read_chair(context: bpy.types.Context, use_markers: bool = True
+               ) -> tuple[bpy.types.Object | bpy.types.Collection, ChairEstimate]:
     """The chosen chair and its canonical frame: the estimate, overridden by the seat marker and
     front arrow when they belong to this chair. Raises UserError."""
     s = settings(context)
@@ -299,7 +317,7 @@ class COUCH_OT_estimate_chair(_Operator):
         front.parent = seat
         front.matrix_parent_inverse = Matrix.Identity(4)
         front.location, front.rotation_euler, front.scale = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
-        seat[CHAIR_KEY] = front[CHAIR_KEY] = chair.name
+        seat[CHAIR_KEY] = front[CHAIR_KEY] = chair_key(chair)
         s.seat_marker, s.front_marker = seat, front
         guess = "" if est.has_back else " (no backrest found: the front is a guess, turn the arrow if needed)"
         self.report({"INFO"}, f"Chair '{chair.name}': seat {est.seat_height:.2f} m high, "
@@ -378,7 +396,7 @@ class COUCH_OT_add_contacts(_Operator):
         return {"FINISHED"}
 
 
-def _closest_on_chair(context: bpy.types.Context, chair: bpy.types.Object
+def _closest_on_chair(context: bpy.types.Context, chair: bpy.types.Object | bpy.types.Collection
                       ) -> Callable[[np.ndarray], np.ndarray]:
     from mathutils.bvhtree import BVHTree
 
@@ -466,19 +484,60 @@ class COUCH_OT_heatmap(_Operator):
         s = settings(context)
         if self.remove:
             chair = _chair(s)
-            if not remove_heatmap(chair):
-                raise UserError(f"'{chair.name}' has no contact heatmap to remove.")
-            self.report({"INFO"}, f"Removed the contact heatmap from '{chair.name}'")
+            removed = [obj.name for obj in _paintable_parts(chair)[0] if remove_heatmap(obj)]
+            if not removed:
+                raise UserError(rpt_("'{}' has no contact heatmap to remove.").format(chair.name))
+            self.report({"INFO"}, rpt_("Removed the contact heatmap from {}").format(
+                ", ".join(f"'{n}'" for n in removed)))
             return {"FINISHED"}
         chair, est = read_chair(context)
+        parts, skipped = _paintable_parts(chair)
+        if not parts:
+            raise UserError(skipped)
         field = chair_field(est)
         models = load_models(context)
+        texts = []
         try:
-            text = paint_heatmap(chair, models, field, est.pose, samples=int(s.heatmap_samples), seed=int(s.seed))
+            for obj in parts:
+                texts.append(paint_heatmap(obj, models, field, est.pose, samples=int(s.heatmap_samples),
+                                           seed=int(s.seed)))
         except ValueError as e:
             raise UserError(f"Cannot paint the heatmap: {e}") from e
-        self.report({"INFO"}, text)
+        if skipped:
+            self.report({"WARNING"}, skipped)
+        self.report({"INFO"}, "; ".join(texts))
         return {"FINISHED"}
+
+
+def _paintable_parts(chair: bpy.types.Object | bpy.types.Collection) -> tuple[list[bpy.types.Object], str]:
+    """The chair's meshes the heatmap may write into, and a warning naming those it must not: linked
+    ones (the library owns them, a reload would drop the paint) and instanced ones (their data is
+    the collection's, shared with every instance)."""
+    from .chair_source import is_linked, mesh_parts
+
+    parts, linked, instanced = [], [], []
+    for obj, matrix in mesh_parts(chair):
+        if is_linked(obj) or is_linked(obj.data):
+            linked.append(obj)
+        elif not np.allclose(np.array(matrix), np.array(obj.matrix_world), atol=1e-9):
+            instanced.append(obj)
+        elif obj not in parts:
+            parts.append(obj)
+    notes = []
+    if linked:
+        libs = sorted({(o.library or o.data.library).filepath if (o.library or o.data.library) else "an override"
+                       for o in linked})
+        notes.append(rpt_("{} linked from {} (not editable here: make it local with Object > Relations > Make "
+                          "Local, or paint it in its library file)").format(
+            ", ".join(f"'{o.name}'" for o in linked), ", ".join(libs)))
+    if instanced:
+        notes.append(rpt_("{} instanced from a collection (their mesh is shared by every instance: use Object > "
+                          "Apply > Make Instances Real to paint this one)").format(
+            ", ".join(f"'{o.name}'" for o in instanced)))
+    text = ""
+    if notes:
+        text = rpt_("The contact heatmap is not written into {}.").format("; ".join(notes))
+    return parts, text
 
 
 # ---------------------------------------------------------------- body, bake, preview
@@ -743,6 +802,25 @@ class COUCH_OT_bake_variants(_Operator):
         return {"FINISHED"}
 
 
+def chair_front(context: bpy.types.Context) -> tuple[float, float] | None:
+    """The ground direction (x, y) the chair faces, for the preview camera: the front arrow when the
+    markers belong to the chair (so a turned or flipped arrow turns the view), else the estimate;
+    None when there is no chair or it cannot be estimated."""
+    s = settings(context)
+    chair = chair_owner(s)
+    if chair is None:
+        return None
+    _, arrow = markers_for(s, chair)
+    if arrow is not None:
+        yaw = heading_of_object(arrow)
+    else:
+        try:
+            yaw = read_chair(context, use_markers=False)[1].yaw
+        except UserError:
+            return None
+    return (math.sin(yaw), -math.cos(yaw))
+
+
 class COUCH_OT_render_preview(_Operator):
     """Render a quick Cycles preview of the chair and the body (a still, or the animation with Animation on)"""
 
@@ -753,7 +831,9 @@ class COUCH_OT_render_preview(_Operator):
         from .preview import render_preview
 
         s = settings(context)
-        objects = [o for o in (_alive(s.chair), _alive(s.armature)) if o is not None]
+        chair = chair_owner(s)
+        chair_objects = list(chair.all_objects) if isinstance(chair, bpy.types.Collection) else [chair]
+        objects = [o for o in (*chair_objects, _alive(s.armature)) if o is not None]
         if not objects:
             raise UserError("Nothing to render: pick a chair (COUCH > Chair) and bake or pick an armature.")
         if not s.preview_path.strip():
@@ -762,7 +842,7 @@ class COUCH_OT_render_preview(_Operator):
         try:
             files = render_preview(context.scene, s.preview_path, objects=objects,
                                    resolution=tuple(s.preview_resolution), samples=int(s.preview_samples),
-                                   animation=bool(s.preview_animation))
+                                   animation=bool(s.preview_animation), front=chair_front(context))
         except (ValueError, OSError) as e:
             raise UserError(f"Preview failed: {e}") from e
         where = files[0] if len(files) == 1 else f"{len(files)} files from {files[0]}" if files else "nothing"

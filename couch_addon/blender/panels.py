@@ -8,7 +8,7 @@ from typing import Any
 import bpy
 
 from .models_cache import DEFAULT_WEIGHTS, weights_path
-from .operators import _alive, markers_for
+from .operators import _alive, chair_owner, markers_for
 
 CATEGORY = "COUCH"
 
@@ -34,7 +34,7 @@ class VIEW3D_PT_couch(_Panel, bpy.types.Panel):
     def draw(self, context: bpy.types.Context) -> None:
         s = context.scene.couch
         col = self.layout.column(align=True)
-        steps = [(s.chair is not None, "Pick a chair mesh"), (s.start is not None, "Add a start point"),
+        steps = [(chair_owner(s) is not None, "Pick a chair mesh"), (s.start is not None, "Add a start point"),
                  (s.armature is not None, "Bake creates a body (or pick an armature)")]
         todo = [text for done, text in steps if not done]
         if todo:
@@ -55,10 +55,13 @@ class VIEW3D_PT_couch_chair(_SubPanel, bpy.types.Panel):
         s = context.scene.couch
         layout = self.layout
         layout.prop(s, "chair")
-        chair = _alive(s.chair)
+        layout.prop(s, "chair_collection", text="Or collection")
+        chair = chair_owner(s)
         if chair is None:
             _hint(layout, "Pick a chair mesh")
             return
+        if chair == _alive(s.chair_collection) and _alive(s.chair) is not None:
+            _hint(layout, "The collection is the chair (clear it to use the object)")
         row = layout.row(align=True)
         row.operator("couch.estimate_chair", icon="ORIENTATION_GIMBAL")
         row.operator("couch.flip_front", icon="LOOP_BACK")
@@ -214,10 +217,10 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
         layout = self.layout
         col = layout.column()
         col.scale_y = 1.4
-        col.enabled = s.chair is not None
+        col.enabled = chair_owner(s) is not None
         col.operator("couch.bake", icon="ANIM")
         box = layout.column(align=True)
-        box.enabled = s.chair is not None
+        box.enabled = chair_owner(s) is not None
         row = box.row(align=True)
         row.operator("couch.bake_variants", icon="RENDERLAYERS")
         row.prop(s, "variant_count", text="")
@@ -228,7 +231,7 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
         sheet = bpy.data.images.get("COUCH_variants")
         if sheet is not None:
             _hint(layout, f"Contact sheet: image '{sheet.name}' (Image Editor)")
-        if s.chair is None:
+        if chair_owner(s) is None:
             _hint(layout, "Pick a chair mesh")
         elif s.start is None:
             _hint(layout, "Add a start point")

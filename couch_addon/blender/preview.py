@@ -33,6 +33,8 @@ import bpy
 import numpy as np
 from mathutils import Vector
 
+from .chair_source import mesh_parts, world_mesh
+
 PREVIEW_COLLECTION = "COUCH_preview"
 LENS_MM = 50.0
 SENSOR_MM = 36.0
@@ -119,7 +121,8 @@ def bounds_points(objects: list[bpy.types.Object], depsgraph: bpy.types.Depsgrap
     """World points (N, 3) that enclose the objects as evaluated now: the vertices of meshes
     (deformed, modifiers applied; tighter than their boxes), bounding-box corners of other
     geometry, bone heads and tails of armatures (padded by ARMATURE_PAD when the armature has no
-    mesh child to give its flesh), and the origins of anything else."""
+    mesh child to give its flesh), the instanced meshes of collection instances, and the origins
+    of anything else."""
     pts: list[np.ndarray] = []
     for obj in _with_children(objects):
         if obj.type == "ARMATURE":
@@ -143,6 +146,10 @@ def bounds_points(objects: list[bpy.types.Object], depsgraph: bpy.types.Depsgrap
             if local is None:
                 local = np.array([tuple(c) for c in ev.bound_box])
             pts.append(local @ m[:3, :3].T + m[:3, 3])
+        elif obj.instance_type == "COLLECTION" and obj.instance_collection is not None:
+            verts, _ = world_mesh(mesh_parts(obj), depsgraph)
+            pts.append(np.concatenate([verts[:: max(1, len(verts) // MAX_MESH_POINTS)],
+                                       np.array(obj.matrix_world.translation)[None]]))
         else:
             pts.append(np.array(obj.matrix_world.translation)[None])
     if not pts:

@@ -1,7 +1,9 @@
 """The add-on's settings: `Scene.couch` (one `CouchSettings` per scene) and the add-on preferences.
 
 Objects the settings point at:
-- `chair`: the chair mesh (any transform; its evaluated mesh in world space is what counts);
+- `chair`: the chair: a mesh, or an empty with the chair's parts as children or a collection
+  instanced (any transform; the evaluated meshes joined in world space are what count,
+  `chair_source.py`); `chair_collection`, when set, is the chair instead: all its meshes;
 - `seat_marker` / `front_marker`: the estimate made by Estimate chair, shown as two empties the
   user can move and turn: the seat marker (a circle on the seat top, its location = the seat
   centre) and the front arrow (a child of the seat marker, a single arrow lying flat that points
@@ -60,6 +62,15 @@ def _is_mesh(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "MESH"
 
 
+def _is_chair(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
+    """A mesh, or an empty with meshes under it (children, or an instanced collection)."""
+    if obj.type == "MESH":
+        return True
+    from .chair_source import mesh_parts
+
+    return obj.type == "EMPTY" and bool(mesh_parts(obj))
+
+
 def _is_armature(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "ARMATURE"
 
@@ -77,8 +88,12 @@ class CouchBoneMapItem(bpy.types.PropertyGroup):
 
 class CouchSettings(bpy.types.PropertyGroup):
     chair: PointerProperty(
-        name="Chair", type=bpy.types.Object, poll=_is_mesh,
-        description="The chair mesh to sit on (any rotation, scale and origin; modifiers count)")
+        name="Chair", type=bpy.types.Object, poll=_is_chair,
+        description="The chair to sit on: a mesh (with its child meshes), an empty with the chair's parts as "
+                    "children, or a collection instance (any rotation, scale and origin; modifiers count)")
+    chair_collection: PointerProperty(
+        name="Chair collection", type=bpy.types.Collection,
+        description="A collection whose meshes together are the chair (used instead of Chair when set)")
     seat_marker: PointerProperty(
         name="Seat marker", type=bpy.types.Object, poll=_is_empty,
         description="Empty on the seat top at the seat centre (made by Estimate chair); move it to change "
