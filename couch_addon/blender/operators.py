@@ -850,6 +850,40 @@ class COUCH_OT_render_preview(_Operator):
         return {"FINISHED"}
 
 
+class COUCH_OT_playblast(_Operator):
+    """Render the frame range fast with Workbench (solid shading) to an MP4 or a PNG sequence, from the preview
+    camera, to check a take's motion (Render preview's Cycles is for stills)"""
+
+    bl_idname = "couch.playblast"
+    bl_label = "Playblast"
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from .preview import playblast
+
+        s = settings(context)
+        scene = context.scene
+        chair = chair_owner(s)
+        chair_objects = list(chair.all_objects) if isinstance(chair, bpy.types.Collection) else [chair]
+        objects = [o for o in (*chair_objects, _alive(s.armature)) if o is not None]
+        if not objects:
+            raise UserError(rpt_("Nothing to play: pick a chair (COUCH > Chair) and bake or pick an armature."))
+        if not s.playblast_path.strip():
+            raise UserError(rpt_("No playblast file: set COUCH > Bake & Preview > Playblast file (e.g. "
+                                 "//couch_playblast.mp4)."))
+        frames = len(range(scene.frame_start, scene.frame_end + 1, max(1, int(s.playblast_step))))
+        t0 = time.perf_counter()
+        try:
+            files = playblast(scene, s.playblast_path, objects=objects, resolution=tuple(s.preview_resolution),
+                              frame_step=int(s.playblast_step), front=chair_front(context))
+        except (ValueError, OSError, RuntimeError) as e:
+            raise UserError(rpt_("Playblast failed: {}").format(e)) from e
+        seconds = time.perf_counter() - t0
+        where = files[0] if len(files) == 1 else rpt_("{} PNG files from {}").format(len(files), files[0])
+        self.report({"INFO"}, rpt_("Playblast of {} frames ({}-{}) in {:.1f} s: {}").format(
+            frames, scene.frame_start, scene.frame_end, seconds, where))
+        return {"FINISHED"}
+
+
 class COUCH_OT_auto_map(_Operator):
     """Fill the bone mapping list with the automatic guess for the armature (by names and hierarchy);
     edit a row to fix a guess"""
@@ -905,7 +939,8 @@ class COUCH_OT_use_take(_Operator):
 classes = (
     COUCH_OT_estimate_chair, COUCH_OT_flip_front, COUCH_OT_add_start, COUCH_OT_add_contacts,
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
-    COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_use_take, COUCH_OT_auto_map,
+    COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_playblast, COUCH_OT_use_take,
+    COUCH_OT_auto_map,
 )
 
 

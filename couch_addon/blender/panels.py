@@ -246,6 +246,11 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
         layout.prop(s, "preview_samples")
         layout.prop(s, "preview_animation")
         layout.operator("couch.render_preview", icon="RENDER_STILL")
+        layout.separator()
+        row = layout.row(align=True)
+        row.prop(s, "playblast_path")
+        row.prop(s, "playblast_step")
+        layout.operator("couch.playblast", icon="RENDER_ANIMATION")
 
 
 lists = (COUCH_UL_takes,)

@@ -1,4 +1,5 @@
-"""A quick Cycles preview of the chair and the body: a still PNG, a PNG sequence or an MP4.
+"""A quick Cycles preview of the chair and the body (a still PNG, a PNG sequence or an MP4), and a
+fast Workbench playblast of a whole take.
 
 `render_preview` frames a camera automatically on the given objects (their evaluated vertices: an
 armature counts with its bones and its child meshes; over the whole frame range when animating,
@@ -14,6 +15,12 @@ collection only while rendering and are deleted with their data afterwards; ever
 touched (engine, samples, resolution, output path and format, frame range, ...), the active camera,
 the world and the current frame are restored. Only Blender's own ``Render Result`` image remains,
 as after any render.
+
+Playblast (`engine="WORKBENCH"`, `playblast`): the same camera, floor and restoring, rendered by
+Workbench instead of Cycles: solid shading with studio light, material colours and no
+anti-aliasing, shadows or cavity, which is what makes it fast on a CPU-only machine (about 0.1 s a
+frame at 480 x 360 on 2 shared cores, so 480 frames in under a minute; 8x anti-aliasing would cost
+5x). Cycles stays the engine for stills.
 
 Movies: a filepath ending in ``.mp4`` writes H.264 in an MPEG-4 container through FFmpeg (in the
 bpy wheel and Blender's releases); where this Blender build lacks FFmpeg, it writes a PNG sequence
@@ -56,8 +63,12 @@ _RENDER_SETTINGS = (
     ("cycles", ("device", "samples", "use_adaptive_sampling", "use_denoising", "denoiser", "max_bounces",
                 "diffuse_bounces", "glossy_bounces", "transmission_bounces", "transparent_max_bounces",
                 "volume_bounces", "use_light_tree", "seed")),
+    ("display", ("render_aa",)),
+    ("display.shading", ("light", "color_type", "show_shadows", "show_cavity", "show_object_outline",
+                         "show_specular_highlight", "show_backface_culling", "show_xray")),
     ("", ("frame_start", "frame_end", "frame_step", "camera", "world")),
 )
+ENGINES = {"CYCLES": "CYCLES", "WORKBENCH": "BLENDER_WORKBENCH"}
 
 
 def denoiser_available() -> bool:
@@ -242,6 +253,7 @@ def _temporary_rig(scene: bpy.types.Scene, points: np.ndarray, front: np.ndarray
     bsdf = next(n for n in mat.node_tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled")
     bsdf.inputs["Base Color"].default_value = FLOOR_COLOR
     bsdf.inputs["Roughness"].default_value = 0.9
+    mat.diffuse_color = FLOOR_COLOR   # what Workbench shows
     mesh.materials.append(mat)
     floor = bpy.data.objects.new("COUCH_preview_floor", mesh)
     made += [floor, mesh, mat]
@@ -275,9 +287,20 @@ def _remove(made: list[bpy.types.ID]) -> None:
                 break
 
 
-def _configure(scene: bpy.types.Scene, resolution: tuple[int, int], samples: int) -> None:
+def _configure_workbench(scene: bpy.types.Scene) -> None:
+    """Solid shading at its cheapest that still reads: studio light, material colours, no AA."""
+    scene.display.render_aa = "OFF"
+    sh = scene.display.shading
+    sh.light = "STUDIO"
+    sh.color_type = "MATERIAL"
+    sh.show_shadows = sh.show_cavity = sh.show_xray = sh.show_backface_culling = False
+    sh.show_object_outline = False
+    sh.show_specular_highlight = True
+
+
+def _configure(scene: bpy.types.Scene, resolution: tuple[int, int], samples: int, engine: str = "CYCLES") -> None:
     r = scene.render
-    r.engine = "CYCLES"
+    r.engine = ENGINES[engine]
     r.resolution_x, r.resolution_y = int(resolution[0]), int(resolution[1])
     r.resolution_percentage = 100
     r.pixel_aspect_x = r.pixel_aspect_y = 1.0
@@ -285,6 +308,9 @@ def _configure(scene: bpy.types.Scene, resolution: tuple[int, int], samples: int
     r.use_border = False
     r.use_compositing = False
     r.use_sequencer = False
+    if engine == "WORKBENCH":
+        _configure_workbench(scene)
+        return
     c = scene.cycles
     c.device = "CPU"
     c.samples = max(1, int(samples))
@@ -327,8 +353,9 @@ def _render(scene: bpy.types.Scene, **kwargs: Any) -> None:
 def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.types.Object],
                    resolution: tuple[int, int] = (480, 360), samples: int = 16, animation: bool = False,
                    frame: int | None = None, frame_step: int = 1,
-                   front: tuple[float, float] | None = None) -> list[str]:
-    """Render `objects` (e.g. the chair and the body's armature) with Cycles on the CPU and return
+                   front: tuple[float, float] | None = None, engine: str = "CYCLES") -> list[str]:
+    """Render `objects` (e.g. the chair and the body's armature) with Cycles on the CPU (or with
+    `engine="WORKBENCH"`: solid shading, `samples` unused) and return
     the written files: one PNG of `frame` (default the current frame); with `animation`, the
     scene's frame range every `frame_step` frames as an MP4 (`filepath` ending in .mp4) or a PNG
     sequence (`filepath` is the prefix). `front`: the world ground direction (x, y) the chair
@@ -337,6 +364,8 @@ def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.t
     objects = [o for o in objects if o is not None]
     if not objects:
         raise ValueError("render_preview needs at least one object to frame")
+    if engine not in ENGINES:
+        raise ValueError(f"engine {engine!r} is not one of {', '.join(ENGINES)}")
     width, height = int(resolution[0]), int(resolution[1])
     if width < 2 or height < 2:
         raise ValueError(f"resolution {resolution} is too small")
@@ -370,7 +399,7 @@ def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.t
             if np.linalg.norm(view) < 1e-9:
                 raise ValueError(f"front {front} is not a direction")
             _, made = _temporary_rig(scene, np.concatenate(pts), view / np.linalg.norm(view), width / height)
-            _configure(scene, (width, height), samples)
+            _configure(scene, (width, height), samples, engine)
             if not animation:
                 if not path.lower().endswith(".png"):
                     path += ".png"
@@ -398,6 +427,16 @@ def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.t
             _remove(made)
     missing = [p for p in written if not os.path.exists(p)]
     if missing:
-        raise RuntimeError(f"Cycles did not write {missing[0]}" + (f" and {len(missing) - 1} more"
+        raise RuntimeError(f"{engine.capitalize()} did not write {missing[0]}" + (f" and {len(missing) - 1} more"
                                                                   if len(missing) > 1 else ""))
     return written
+
+
+def playblast(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.types.Object],
+              resolution: tuple[int, int] = (480, 360), frame_step: int = 1,
+              front: tuple[float, float] | None = None) -> list[str]:
+    """A Workbench render of the scene's frame range (every `frame_step` frames): an MP4 for a
+    `filepath` ending in .mp4 (where FFmpeg is built in), else a PNG sequence; as `render_preview`
+    for everything else. Returns the files written."""
+    return render_preview(scene, filepath, objects=objects, resolution=resolution, animation=True,
+                          frame_step=frame_step, front=front, engine="WORKBENCH")

@@ -161,6 +161,13 @@ class CouchSettings(bpy.types.PropertyGroup):
     preview_animation: BoolProperty(
         name="Animation", default=False,
         description="Render the whole frame range (an .mp4 path makes a movie) instead of the current frame")
+    playblast_path: StringProperty(
+        name="Playblast file", default="//couch_playblast.mp4", subtype="FILE_PATH",
+        description="Where Playblast writes: an .mp4 movie, or a PNG sequence prefix for any other name "
+                    "(// = next to the .blend file)")
+    playblast_step: IntProperty(
+        name="Step", default=1, min=1, max=100,
+        description="Playblast every this many frames (1: every frame)")
     bone_map: CollectionProperty(
         type=CouchBoneMapItem, name="Bone mapping",
         description="Which bone of the armature plays each SMPL joint (Auto-map fills it; used for this armature)")
