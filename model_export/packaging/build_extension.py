@@ -40,6 +40,9 @@ BUNDLED = ("trimesh", "xatlas")
 # Blender 4.4 to 5.0 embed Python 3.11.
 PYTHON_VERSION = "3.11"
 PYTHON_TAG = "cp311"
+# The Python each Blender release embeds (the VFX reference platform of its year); the manifest's
+# [blender_version_min, blender_version_max) may only admit releases listed here on PYTHON_VERSION.
+BLENDER_PYTHON = {(4, 4): "3.11", (4, 5): "3.11", (5, 0): "3.11", (5, 1): "3.13"}
 # Blender platform -> pip --platform tags of wheels it can load (Blender 4.4+ needs glibc 2.28 and
 # macOS 11.2; pip expands a macOS tag to older macOS versions, but not manylinux_2_28 to older glibc).
 PIP_PLATFORMS = {
@@ -95,7 +98,39 @@ def read_manifest(path: Path = MANIFEST) -> dict:
         raise BuildError(f"{path}: unknown platforms {unknown} (known: {sorted(PIP_PLATFORMS)})")
     if not data.get("platforms"):
         raise BuildError(f"{path}: list the supported 'platforms' (wheels are bundled per platform)")
+    check_blender_range(data, path)
     return data
+
+
+def _version(text: str) -> tuple[int, int, int]:
+    parts = [int(x) for x in str(text).split(".")]
+    return tuple((parts + [0, 0, 0])[:3])  # type: ignore[return-value]
+
+
+def check_blender_range(data: dict, path: Path = MANIFEST) -> list[tuple[int, int]]:
+    """The Blender releases the manifest admits, each checked to embed the wheels' Python: a Blender
+    on another Python refuses the extension (its cp311 wheels do not load), so the manifest must
+    stop below it with `blender_version_max` (exclusive). Raises BuildError."""
+    if "blender_version_max" not in data:
+        first_other = min(v for v, py in BLENDER_PYTHON.items() if py != PYTHON_VERSION)
+        raise BuildError(f"{path}: no blender_version_max: the bundled wheels are {PYTHON_TAG} and Blender "
+                         f"{first_other[0]}.{first_other[1]} runs Python {BLENDER_PYTHON[first_other]}; set "
+                         f"blender_version_max = \"{first_other[0]}.{first_other[1]}.0\"")
+    lo, hi = _version(data["blender_version_min"]), _version(data["blender_version_max"])
+    if hi <= lo:
+        raise BuildError(f"{path}: blender_version_max {data['blender_version_max']} is not above "
+                         f"blender_version_min {data['blender_version_min']}")
+    admitted = [v for v in sorted(BLENDER_PYTHON) if lo < (*v, 99) and (*v, 0) < hi]
+    wrong = [v for v in admitted if BLENDER_PYTHON[v] != PYTHON_VERSION]
+    if wrong:
+        raise BuildError(f"{path}: Blender {wrong[0][0]}.{wrong[0][1]} runs Python {BLENDER_PYTHON[wrong[0]]}, "
+                         f"not the wheels' {PYTHON_VERSION}: lower blender_version_max to "
+                         f"{wrong[0][0]}.{wrong[0][1]}.0 (or bundle wheels for it)")
+    newest = max(BLENDER_PYTHON)
+    if hi > (newest[0], newest[1] + 1, 0):
+        raise BuildError(f"{path}: blender_version_max {data['blender_version_max']} admits releases after "
+                         f"{newest[0]}.{newest[1]} whose Python is not known here (BLENDER_PYTHON)")
+    return admitted
 
 
 def parse_wheel_name(filename: str) -> tuple[str, str, list[str], list[str], list[str]]:

@@ -257,6 +257,24 @@ def test_repo_manifest_has_no_generated_entries() -> None:
     assert tuple(int(x) for x in data["blender_version_min"].split(".")) >= (4, 4, 0)
 
 
+def test_manifest_admits_only_blenders_on_the_wheels_python(monkeypatch: pytest.MonkeyPatch) -> None:
+    """blender_version_max stops below the first Blender on another Python than the cp311 wheels."""
+    data = bx.read_manifest()
+    assert bx.check_blender_range(data) == [(4, 4), (4, 5), (5, 0)]
+    assert {bx.BLENDER_PYTHON[v] for v in bx.check_blender_range(data)} == {bx.PYTHON_VERSION}
+    base = {k: v for k, v in data.items() if k != "blender_version_max"}
+    with pytest.raises(bx.BuildError, match=r"no blender_version_max.*set blender_version_max = \"5.1.0\""):
+        bx.check_blender_range(base)
+    with pytest.raises(bx.BuildError, match=r"Blender 5.1 runs Python 3.13.*lower blender_version_max to 5.1.0"):
+        bx.check_blender_range({**base, "blender_version_max": "5.2.0"})
+    with pytest.raises(bx.BuildError, match="is not above"):
+        bx.check_blender_range({**base, "blender_version_max": "4.4.0"})
+    assert bx.check_blender_range({**base, "blender_version_max": "5.0.1"}) == [(4, 4), (4, 5), (5, 0)]
+    monkeypatch.setattr(bx, "BLENDER_PYTHON", {(4, 4): "3.11", (4, 5): "3.11"})   # releases not yet known
+    with pytest.raises(bx.BuildError, match="not known here"):
+        bx.check_blender_range({**base, "blender_version_max": "5.1.0"})
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Blender's validator and a real install
 
