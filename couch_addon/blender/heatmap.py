@@ -155,13 +155,23 @@ def _heat_material(name: str, image: bpy.types.Image | None, uv_name: str) -> bp
     return mat
 
 
+def heat_contacts(models: Models, field: MeshField, chair_pose: np.ndarray, *, samples: int = 256,
+                  seed: int = 0) -> np.ndarray:
+    """The heatmap's contacts: `samples` ContactNet proposals' palms projected onto the chair (world, (K, 3))."""
+    pose = np.asarray(chair_pose, dtype=np.float64)
+    raw = sample_contacts(models, field, pose, n=int(samples), seed=int(seed))
+    return cd.project_to_surface(cd.contact_points(raw), posed_sdf(field, pose))
+
+
 def paint_heatmap(chair_obj: bpy.types.Object, models: Models, field: MeshField, chair_pose: np.ndarray, *,
                   samples: int = 256, seed: int = 0, mode: str = "auto", resolution: int = TEXTURE_RESOLUTION,
-                  bandwidth: float = cd.BANDWIDTH) -> str:
+                  bandwidth: float = cd.BANDWIDTH, contacts: np.ndarray | None = None) -> str:
     """Paint the ContactNet contact density onto `chair_obj` (a mesh object). `field` is the chair's
     `MeshField` in its canonical frame and `chair_pose` (x, y, z, yaw) that frame's world pose.
     `mode`: "auto" (texture when the mesh is coarser than the kernel, else vertex colours),
-    "texture" or "vertex". Paints over an earlier heatmap. Returns a one-line summary."""
+    "texture" or "vertex". Paints over an earlier heatmap. `contacts` ((K, 3) world points on the
+    chair, from `heat_contacts`) skips the sampling: a chair of several parts paints every part from
+    the same contacts, so their colours match. Returns a one-line summary."""
     if chair_obj is None or chair_obj.type != "MESH":
         raise ValueError("the contact heatmap needs a mesh object for the chair")
     if mode not in ("auto", "texture", "vertex"):
@@ -174,9 +184,8 @@ def paint_heatmap(chair_obj: bpy.types.Object, models: Models, field: MeshField,
     if len(me.polygons) == 0:
         raise ValueError(f"{chair_obj.name!r} has no faces to paint")
 
-    pose = np.asarray(chair_pose, dtype=np.float64)
-    raw = sample_contacts(models, field, pose, n=int(samples), seed=int(seed))
-    contacts = cd.project_to_surface(cd.contact_points(raw), posed_sdf(field, pose))
+    if contacts is None:
+        contacts = heat_contacts(models, field, chair_pose, samples=samples, seed=seed)
     scale = cd.density_scale(contacts, bandwidth)
     world = _world_vertices(chair_obj)
     tris, loops = _loop_triangles(me)

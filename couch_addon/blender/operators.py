@@ -479,7 +479,7 @@ class COUCH_OT_heatmap(_Operator):
     remove: BoolProperty(name="Remove", default=False, description="Remove the heatmap instead of painting it")
 
     def run(self, context: bpy.types.Context) -> set[str]:
-        from .heatmap import paint_heatmap, remove_heatmap
+        from .heatmap import heat_contacts, paint_heatmap, remove_heatmap
 
         s = settings(context)
         if self.remove:
@@ -498,9 +498,10 @@ class COUCH_OT_heatmap(_Operator):
         models = load_models(context)
         texts = []
         try:
+            contacts = heat_contacts(models, field, est.pose, samples=int(s.heatmap_samples), seed=int(s.seed))
             for obj in parts:
                 texts.append(paint_heatmap(obj, models, field, est.pose, samples=int(s.heatmap_samples),
-                                           seed=int(s.seed)))
+                                           seed=int(s.seed), contacts=contacts))
         except ValueError as e:
             raise UserError(f"Cannot paint the heatmap: {e}") from e
         if skipped:

@@ -105,7 +105,9 @@ def test_several_objects_under_an_empty(addon: Any) -> None:
             assert after[name] == state, name
 
 
-def test_a_collection_is_the_chair(addon: Any) -> None:
+def test_a_collection_is_the_chair(addon: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    from couch_addon.blender import heatmap
+
     coll = bpy.data.collections.new("ChairParts")
     bpy.context.scene.collection.children.link(coll)
     box_objects(coll, POSE)
@@ -120,8 +122,12 @@ def test_a_collection_is_the_chair(addon: Any) -> None:
     assert addon.seat_marker[ops.CHAIR_KEY] == "collection:ChairParts"
     assert mesh_state() == markers_added(before)     # only the two markers
     addon.heatmap_samples = 8
+    calls = []
+    sample = heatmap.sample_contacts
+    monkeypatch.setattr(heatmap, "sample_contacts", lambda *a, **k: calls.append(1) or sample(*a, **k))
     result, reports = _call(ops.COUCH_OT_heatmap)
     assert result == {"FINISHED"}, reports
+    assert len(calls) == 1                      # every part painted from the same ContactNet samples
     assert all("COUCH_heat" in o.data.attributes for o in coll.objects if not o.hide_render)
     assert "COUCH_heat" not in helper.data.attributes
     assert _call(ops.COUCH_OT_heatmap, remove=True)[0] == {"FINISHED"}

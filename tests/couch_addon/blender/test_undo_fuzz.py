@@ -82,8 +82,8 @@ def _run(name: str, tmp_path: Path, rng: np.random.Generator) -> str:
 
 
 OPERATORS = ("estimate_chair", "flip_front", "add_start", "add_contacts", "snap_contacts", "sample_contacts",
-             "create_body", "bake", "bake", "bake", "heatmap", "heatmap", "use_take", "use_take", "auto_map",
-             "playblast")
+             "create_body", "bake", "bake", "bake", "bake_variants", "heatmap", "heatmap", "use_take", "use_take",
+             "auto_map", "playblast")
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
