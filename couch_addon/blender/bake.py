@@ -40,19 +40,21 @@ other than the pelvis's parent must stay at rest.
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
 `distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
-within the angle and the pelvis within the distance of the full bake at every frame. Bezier keys
-start from the linear reduction and get keys back where Blender's own evaluation of the curve
-(`FCurve.evaluate`) leaves the bound, until no frame does.
+within the angle and the pelvis within the distance of the full bake at every frame (each curve
+keeps its own keys). Bezier keys start from the linear reduction and get keys back where
+Blender's own evaluation of the curves (`FCurve.evaluate`) leaves the bound, until no frame does.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import bpy
 import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
 from mathutils import Euler, Matrix, Quaternion
 
-from ..core.key_reduction import channel_tolerance, keep_constant, keep_linear
+from ..core.key_reduction import add_worst, channel_bound, channel_error, first_share, keep_channel
 from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
 from .rig import find_rig, rest_frame, world_rotation_scale
 
@@ -143,25 +145,24 @@ def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolatio
     fc.update()
 
 
-def _reduce_curve(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str, tolerance: float) -> int:
-    """Key (x, y) on `fc` with as few keys as keep it within `tolerance` of every sample; returns the count."""
+def _reduce_channel(curves: list[bpy.types.FCurve], x: np.ndarray, y: np.ndarray, interpolation: str,
+                    tolerance: float, error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float) -> int:
+    """Key one channel's values y (N, C) at times x on its C curves with as few keys as keep it within
+    `tolerance` by `error` at every sample (`core.key_reduction.keep_channel`); returns the keys written."""
+    def write(keep: np.ndarray) -> None:
+        for i, fc in enumerate(curves):
+            _write_keys(fc, x[keep[:, i]], y[keep[:, i], i], interpolation)
+
     if tolerance <= 0 or len(x) < 3:
-        _write_keys(fc, x, y, interpolation)
-        return len(x)
-    keep = keep_constant(y, tolerance) if interpolation == "CONSTANT" else keep_linear(x, y, tolerance)
-    _write_keys(fc, x[keep], y[keep], interpolation)
-    if interpolation != "BEZIER":
-        return int(keep.sum())
-    while True:   # Bezier handles overshoot where a linear segment was enough: put keys back there
-        err = np.abs(np.array([fc.evaluate(f) for f in x]) - y)
-        bad = err > tolerance
-        if not bad.any():
-            return int(keep.sum())
-        segment = np.searchsorted(np.flatnonzero(keep), np.arange(len(x)), side="right")
-        for seg in np.unique(segment[bad]):
-            inside = np.flatnonzero(bad & (segment == seg))
-            keep[inside[np.argmax(err[inside])]] = True
-        _write_keys(fc, x[keep], y[keep], interpolation)
+        write(np.ones(y.shape, bool))
+        return y.size
+    keep = keep_channel(x, y, tolerance, error, constant=interpolation == "CONSTANT", share=share)
+    write(keep)
+    # Bezier handles overshoot where a straight segment was enough: keys back there, until none does.
+    while interpolation == "BEZIER" and add_worst(
+            keep, error(np.array([[fc.evaluate(f) for fc in curves] for f in x]), y), tolerance):
+        write(keep)
+    return int(keep.sum())
 
 
 def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
@@ -178,18 +179,32 @@ def action_fcurves(action: bpy.types.Action) -> list[bpy.types.FCurve]:
 
 def edit_curves(action: bpy.types.Action, interpolation: str = "LINEAR", angle_tolerance: float = 0.0,
                 distance_tolerance: float = 0.0, scale: float = 1.0) -> tuple[int, int]:
-    """Give every pose F-curve of `action` the `interpolation` and, with a tolerance above 0, only the
-    keys needed to stay within it of its present keys (rotations within `angle_tolerance` radians per
-    bone, locations within `distance_tolerance` m in the world for an armature of world `scale`).
-    Returns (keys kept, keys before). Run it on a full bake: the bound is relative to its keys."""
+    """Give every F-curve of `action` the `interpolation` and, with a tolerance above 0, only the keys
+    needed to stay within it of its present keys, channel by channel (the curves of one data path:
+    rotations within `angle_tolerance` radians per bone, locations within `distance_tolerance` m in
+    the world for an armature of world `scale`). Returns (keys kept, keys before). Run it on a full
+    bake: the bound is relative to its keys."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
+    channels: list[tuple[str, list[bpy.types.FCurve]]] = []
+    for bag in (bag for layer in action.layers for strip in layer.strips for bag in strip.channelbags):
+        paths: dict[str, list[bpy.types.FCurve]] = {}
+        for fc in bag.fcurves:
+            paths.setdefault(fc.data_path, []).append(fc)
+        channels += paths.items()
     kept = total = 0
-    for fc in action_fcurves(action):
-        x, y = _curve_keys(fc)
-        tol = channel_tolerance(fc.data_path.rpartition(".")[2], angle_tolerance, distance_tolerance, scale)
-        total += len(x)
-        kept += _reduce_curve(fc, x, y, interpolation, tol)
+    for path, curves in channels:
+        curves.sort(key=lambda fc: fc.array_index)
+        keys = [_curve_keys(fc) for fc in curves]
+        x = np.unique(np.concatenate([k[0] for k in keys]))
+        if all(len(k[0]) == len(x) for k in keys):
+            y = np.stack([k[1] for k in keys], -1)
+        else:    # curves keyed at different frames: their values at every frame any of them keys
+            y = np.array([[fc.evaluate(f) for fc in curves] for f in x])
+        prop = path.rpartition(".")[2]
+        total += sum(len(k[0]) for k in keys)
+        kept += _reduce_channel(curves, x, y, interpolation, channel_bound(prop, angle_tolerance, distance_tolerance),
+                                channel_error(prop, scale), first_share(prop))
     return kept, total
 
 
@@ -263,13 +278,14 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     counts = [0, 0]
 
     def key(path: str, values: np.ndarray, group: str) -> None:
-        tol = channel_tolerance(path.rpartition(".")[2], angle_tolerance, distance_tolerance, w_scale)
-        for i in range(values.shape[1]):
-            fc = bag.fcurves.new(path, index=i, group_name=group)
-            # The values as the F-curve stores them (float32): the bound is against what a full bake keys.
-            y = values[:, i].astype(np.float32).astype(np.float64)
-            counts[0] += _reduce_curve(fc, frames, y, interpolation, tol)
-            counts[1] += t
+        prop = path.rpartition(".")[2]
+        curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(values.shape[1])]
+        # The values as the F-curves store them (float32): the bound is against what a full bake keys.
+        y = values.astype(np.float32).astype(np.float64)
+        counts[0] += _reduce_channel(curves, frames, y, interpolation,
+                                     channel_bound(prop, angle_tolerance, distance_tolerance),
+                                     channel_error(prop, w_scale), first_share(prop))
+        counts[1] += t * values.shape[1]
 
     for k, j in enumerate(present):
         n = names[j]

@@ -1,37 +1,89 @@
-"""Fewer keys on a baked curve, within an error bound, so an animator can edit the take.
+"""Fewer keys on a baked channel, within an error bound, so an animator can edit the take.
 
-A bake keys every frame (99 F-curves x 480 keys for 16 s). `keep_linear` keeps the keys a
-Douglas-Peucker split needs so that linear interpolation between the kept keys is within
-`tolerance` of every original key (the vertical error, measured at every key time; between keys
-both curves are linear, so the bound holds at every time). `keep_constant` keeps a key wherever a
-stepped curve holding the last kept value would leave the tolerance. Both keep the first and the
-last key, so a reduced take spans the same frames. Bezier curves depend on
-Blender's handles, so the add-on refines a `keep_linear` start against Blender's own evaluation
-(`blender/bake.py`, `edit_curves`).
+A bake keys every frame (99 F-curves x 480 keys for 16 s). A channel is the 3 or 4 F-curves of
+one bone property (a rotation or the pelvis location); its error is what the animator sees
+(`channel_error`): the angle between the rotations (quaternions normalised, as Blender does for
+the pose), or the world distance of the location (times the armature's scale). Euler angles use
+the sum of the three angle errors, which bounds the rotation's error in any order.
 
-Tolerances per channel: `channel_tolerance` turns a rotation bound (radians) and a distance bound
-(metres) into the per-component bound of a rotation mode's values: a quaternion whose four
-components are each within e of a unit quaternion is within 4 e (1 + 2 e) of its rotation, under
-4.5 e for any tolerance up to 10 degrees; three Euler
-angles within e make at most 3 e; an axis-angle within e (angle and axis) about 1 + 2 * sqrt(3) <
-8 times e. A location within e per component is within sqrt(3) e, times the armature's scale.
+`keep_linear` keeps the keys a Douglas-Peucker split needs so that linear interpolation between
+them is within the tolerance at every original key time; `keep_constant` keeps a key wherever a
+stepped curve holding the last kept value would leave it. Both keep the first and the last key,
+so a reduced take spans the same frames. `keep_channel` reduces each curve of a channel on its
+own (fewer keys than one set of frames for the whole bone: 21 % against 32 % of a 16 s bake) with
+a share of the tolerance, then checks the channel's own error at every key time and puts keys
+back, on all its curves, at the worst frame of each stretch that leaves the bound.
+Bezier curves depend on Blender's handles, so the add-on refines that start against Blender's
+own evaluation the same way (`blender/bake.py`, `edit_curves`).
 
 numpy only (no bpy).
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Callable
 
 import numpy as np
 
-_PER_COMPONENT = {"rotation_quaternion": 4.5, "rotation_euler": 3.0, "rotation_axis_angle": 8.0}
+ROTATIONS = ("rotation_quaternion", "rotation_euler", "rotation_axis_angle")
+Error = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def keep_linear(x: np.ndarray, y: np.ndarray, tolerance: float) -> np.ndarray:
-    """Boolean mask (N,) of the samples (x increasing) to keep so that the polyline through the kept
-    ones is within `tolerance` of every sample; the first and last are always kept."""
-    x, y = np.asarray(x, float), np.asarray(y, float)
+def _max_abs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.abs(a - b).max(-1)
+
+
+def _quat_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle between the rotations of quaternions (..., 4), which need not be unit length."""
+    a = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    b = np.where(np.sum(a * b, -1, keepdims=True) < 0, -b, b)
+    return 4.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1))
+
+
+def _axis_angle_quat(v: np.ndarray) -> np.ndarray:
+    """(angle, x, y, z) -> quaternion (w, x, y, z), the axis normalised (Blender's reading)."""
+    axis = v[..., 1:]
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    axis = np.where(n > 1e-12, axis / np.maximum(n, 1e-12), np.array([0.0, 0.0, 1.0]))
+    half = v[..., :1] / 2
+    return np.concatenate([np.cos(half), np.sin(half) * axis], -1)
+
+
+def channel_error(prop: str, scale: float = 1.0) -> Error:
+    """The error between an approximation and the exact values (..., C) of a channel `prop`
+    (rotation_quaternion, rotation_euler, rotation_axis_angle: radians; location: metres in the
+    world for an armature of world `scale`; anything else: the largest component difference)."""
+    if prop == "rotation_quaternion":
+        return _quat_angle
+    if prop == "rotation_euler":
+        return lambda a, b: np.abs(a - b).sum(-1)
+    if prop == "rotation_axis_angle":
+        return lambda a, b: _quat_angle(_axis_angle_quat(a), _axis_angle_quat(b))
+    if prop == "location":
+        return lambda a, b: np.linalg.norm(a - b, axis=-1) * float(scale)
+    return _max_abs
+
+
+def channel_bound(prop: str, angle: float, distance: float) -> float:
+    """The tolerance of a channel: `angle` for rotations, `distance` for the location, else 0 (kept whole)."""
+    if prop in ROTATIONS:
+        return max(0.0, float(angle))
+    if prop == "location":
+        return max(0.0, float(distance))
+    return 0.0
+
+
+def _as_channels(y: np.ndarray) -> np.ndarray:
+    y = np.asarray(y, float)
+    return y[:, None] if y.ndim == 1 else y
+
+
+def keep_linear(x: np.ndarray, y: np.ndarray, tolerance: float, error: Error = _max_abs) -> np.ndarray:
+    """Boolean mask (N,) of the samples (x increasing; y (N,) or (N, C)) to keep so that linear
+    interpolation between the kept ones is within `tolerance` of every sample by `error`; the first
+    and last are always kept."""
+    x, y = np.asarray(x, float), _as_channels(y)
     n = len(y)
     keep = np.zeros(n, bool)
     if n == 0:
@@ -42,8 +94,8 @@ def keep_linear(x: np.ndarray, y: np.ndarray, tolerance: float) -> np.ndarray:
         a, b = stack.pop()
         if b - a < 2:
             continue
-        t = (x[a + 1:b] - x[a]) / (x[b] - x[a])
-        err = np.abs(y[a + 1:b] - (y[a] + t * (y[b] - y[a])))
+        t = ((x[a + 1:b] - x[a]) / (x[b] - x[a]))[:, None]
+        err = error(y[a] + t * (y[b] - y[a]), y[a + 1:b])
         k = int(np.argmax(err))
         if err[k] > tolerance:
             m = a + 1 + k
@@ -52,30 +104,71 @@ def keep_linear(x: np.ndarray, y: np.ndarray, tolerance: float) -> np.ndarray:
     return keep
 
 
-def keep_constant(y: np.ndarray, tolerance: float) -> np.ndarray:
-    """Boolean mask (N,) of the samples a stepped (constant) curve needs: a key wherever the value
-    moved more than `tolerance` from the last kept one; the first and last are always kept (the
-    take keeps its length)."""
-    y = np.asarray(y, float)
+def keep_constant(y: np.ndarray, tolerance: float, error: Error = _max_abs) -> np.ndarray:
+    """Boolean mask (N,) of the samples (y (N,) or (N, C)) a stepped (constant) channel needs: a key
+    wherever the value moved more than `tolerance` by `error` from the last kept one; the first and
+    last are always kept (the take keeps its length)."""
+    y = _as_channels(y)
     keep = np.zeros(len(y), bool)
     if len(y) == 0:
         return keep
+    held = 0
     keep[0] = True
-    held = y[0]
-    for i in range(1, len(y)):
-        if abs(y[i] - held) > tolerance:
-            keep[i] = True
-            held = y[i]
+    while True:
+        err = error(np.broadcast_to(y[held], y[held + 1:].shape), y[held + 1:])
+        over = np.flatnonzero(err > tolerance)
+        if not len(over):
+            break
+        held = held + 1 + int(over[0])
+        keep[held] = True
     keep[-1] = True
     return keep
 
 
-def channel_tolerance(prop: str, angle: float, distance: float, scale: float = 1.0) -> float:
-    """The per-component bound on a channel's values (`prop`: rotation_quaternion, rotation_euler,
-    rotation_axis_angle or location) that keeps its rotation within `angle` radians or its world
-    position within `distance` metres (`scale`: the armature's world scale); 0 for anything else."""
-    if prop in _PER_COMPONENT:
-        return max(0.0, float(angle)) / _PER_COMPONENT[prop]
-    if prop == "location":
-        return max(0.0, float(distance)) / (math.sqrt(3.0) * max(float(scale), 1e-12))
-    return 0.0
+# The share of a channel's tolerance each of its curves gets at first: the components' errors
+# rarely peak together, so a first pass with more than a worst-case share (a quaternion's angle is
+# up to about 4x a component's error) and a few keys put back keeps fewest keys. These shares kept
+# fewest on a 16 s bake (1.4 / 2 / 2.6 / 3.2 for quaternions: 23.9 / 21.4 / 20.9 / 22.4 %).
+_FIRST_SHARE = {"rotation_quaternion": 2.6, "rotation_euler": 2.0, "rotation_axis_angle": 3.0, "location": 1.4}
+
+
+def first_share(prop: str) -> float:
+    """The divisor of the tolerance each curve of channel `prop` is first reduced with."""
+    return _FIRST_SHARE.get(prop, 1.0)
+
+
+def add_worst(keep: np.ndarray, err: np.ndarray, tolerance: float) -> bool:
+    """Put keys back (on every curve of `keep` (N, C)) at the worst frame of each run of consecutive
+    frames whose channel error `err` (N,) exceeds `tolerance`; False when none does."""
+    bad = err > tolerance
+    if not bad.any():
+        return False
+    edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+    for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+        keep[a + int(np.argmax(err[a:b]))] = True
+    return True
+
+
+def _played(x: np.ndarray, y: np.ndarray, keep: np.ndarray, constant: bool) -> np.ndarray:
+    """What curves keyed at `keep` (N, C) play at the times x: linear or stepped between keys."""
+    out = np.empty_like(y)
+    for i in range(y.shape[1]):
+        idx = np.flatnonzero(keep[:, i])
+        if constant:
+            out[:, i] = y[idx[np.searchsorted(idx, np.arange(len(x)), side="right") - 1], i]
+        else:
+            out[:, i] = np.interp(x, x[idx], y[idx, i])
+    return out
+
+
+def keep_channel(x: np.ndarray, y: np.ndarray, tolerance: float, error: Error, constant: bool = False,
+                 share: float = 2.0) -> np.ndarray:
+    """Boolean mask (N, C) of the keys each curve of a channel y (N, C) keeps so that the channel
+    plays (linear, or stepped with `constant`) within `tolerance` by `error` at every sample."""
+    y = _as_channels(y)
+    part = tolerance / max(share, 1.0)
+    keep = np.stack([keep_constant(y[:, i], part) if constant else keep_linear(x, y[:, i], part)
+                     for i in range(y.shape[1])], -1)
+    while add_worst(keep, error(_played(x, y, keep, constant), y), tolerance):
+        pass
+    return keep

@@ -87,7 +87,7 @@ def test_reduced_keys_stay_within_the_bound_at_every_frame(addon: Any) -> None:
         assert rot.max() <= ANGLE * 1.001, (interpolation, math.degrees(rot.max()))
         assert loc.max() <= DISTANCE * 1.001, (interpolation, loc.max())
         assert drift.max() < 0.02      # errors add up along a chain: 0.1 deg per joint, a few mm at the hands
-    assert kept["LINEAR"] < 0.35 and kept["BEZIER"] < 0.35, kept
+    assert kept["LINEAR"] < 0.3 and kept["BEZIER"] < 0.3 and kept["CONSTANT"] < 0.5, kept
     # Without reduction a Bezier or stepped take plays the full bake's pose on every frame.
     ref_basis, _ = pose_at_every_frame(arm, full)
     stepped = full.copy()

@@ -1,5 +1,5 @@
-"""Key reduction (numpy): the kept keys reproduce every sample within the tolerance, and fewer are kept
-the smoother the curve is."""
+"""Key reduction (numpy): the kept keys reproduce every sample within the tolerance, by the channel's
+own error (rotation angle, world distance), and fewer are kept the smoother the curve is."""
 
 from __future__ import annotations
 
@@ -7,7 +7,19 @@ import math
 
 import numpy as np
 
-from couch_addon.core.key_reduction import channel_tolerance, keep_constant, keep_linear
+from couch_addon.core.key_reduction import (
+    channel_bound,
+    channel_error,
+    first_share,
+    keep_channel,
+    keep_constant,
+    keep_linear,
+)
+from couch_addon.core.resample import slerp_quats
+
+
+def held(y: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    return y[np.flatnonzero(keep)][np.searchsorted(np.flatnonzero(keep), np.arange(len(y)), side="right") - 1]
 
 
 def test_linear_reduction_is_within_the_tolerance_at_every_sample() -> None:
@@ -28,22 +40,45 @@ def test_constant_reduction_holds_within_the_tolerance() -> None:
     x = np.arange(300.0)
     y = np.sin(x / 30.0)
     keep = keep_constant(y, 0.01)
-    held = y[keep][np.searchsorted(np.flatnonzero(keep), np.arange(len(x)), side="right") - 1]
-    assert np.abs(held - y).max() <= 0.01 and keep[0] and keep[-1] and keep.sum() < len(x)
+    assert np.abs(held(y, keep) - y).max() <= 0.01 and keep[0] and keep[-1] and keep.sum() < len(x)
 
 
-def test_channel_tolerances_bound_the_rotation() -> None:
-    """A quaternion with each component off by the per-component bound is within the angle bound."""
-    angle = math.radians(0.1)
-    e = channel_tolerance("rotation_quaternion", angle, 0.001)
+def test_a_quaternion_channel_is_reduced_by_its_rotation_angle() -> None:
+    """A slow turn keyed as quaternions: linear (per-component, normalised by Blender) and stepped
+    reductions stay within 0.1 deg of every frame's rotation, the bone's keys at shared frames."""
     rng = np.random.default_rng(1)
-    for _ in range(200):
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        p = q + rng.choice([-e, e], 4)
-        p /= np.linalg.norm(p)
-        if q @ p < 0:
-            p = -p
-        assert 4 * math.atan2(np.linalg.norm(q - p), np.linalg.norm(q + p)) <= angle
-    assert math.isclose(channel_tolerance("location", angle, 0.001, scale=0.01), 0.1 / math.sqrt(3))
-    assert channel_tolerance("scale", angle, 0.001) == 0.0
+    t = np.linspace(0, 1, 480)
+    key_q = rng.normal(size=(5, 4))
+    key_q /= np.linalg.norm(key_q, axis=-1, keepdims=True)
+    seg = np.minimum((t * 4).astype(int), 3)
+    q = slerp_quats(key_q[seg], key_q[seg + 1], t * 4 - seg)
+    x = np.arange(480.0)
+    angle = math.radians(0.1)
+    err = channel_error("rotation_quaternion")
+    keep = keep_linear(x, q, angle, err)
+    approx = np.stack([np.interp(x, x[keep], q[keep, i]) for i in range(4)], -1)
+    assert err(approx, q).max() <= angle and keep.mean() < 0.5
+    stepped = keep_constant(q, angle, err)
+    assert err(held(q, stepped), q).max() <= angle
+    # Each curve on its own keys (keep_channel; on real motion that keeps fewer keys, on these
+    # great-circle arcs, where all four components bend together, more): still within the angle.
+    own = keep_channel(x, q, angle, err, share=first_share("rotation_quaternion"))
+    played = np.stack([np.interp(x, x[own[:, i]], q[own[:, i], i]) for i in range(4)], -1)
+    assert err(played, q).max() <= angle and own.mean() < 0.5 and own[[0, -1]].all()
+    own_stepped = keep_channel(x, q, angle, err, constant=True, share=2.0)
+    steps = np.stack([held(q[:, i], own_stepped[:, i]) for i in range(4)], -1)
+    assert err(steps, q).max() <= angle and own_stepped[[0, -1]].all()
+
+
+def test_channel_errors_and_bounds() -> None:
+    a = np.array([[1.0, 0.0, 0.0, 0.0]])
+    half = math.radians(0.05)
+    b = np.array([[math.cos(half), math.sin(half), 0.0, 0.0]]) * 2.0       # length does not matter
+    assert math.isclose(channel_error("rotation_quaternion")(a, b)[0], math.radians(0.1), rel_tol=1e-9)
+    assert math.isclose(channel_error("rotation_quaternion")(a, -b)[0], math.radians(0.1), rel_tol=1e-9)
+    aa = channel_error("rotation_axis_angle")(np.array([[0.3, 0, 0, 2.0]]), np.array([[0.31, 0, 0, 1.0]]))
+    assert math.isclose(aa[0], 0.01, rel_tol=1e-9)
+    assert math.isclose(channel_error("rotation_euler")(np.zeros((1, 3)), np.array([[0.1, -0.2, 0.05]]))[0], 0.35)
+    assert math.isclose(channel_error("location", 0.01)(np.zeros((1, 3)), np.array([[3.0, 4.0, 0.0]]))[0], 0.05)
+    assert channel_bound("rotation_euler", 0.1, 0.001) == 0.1 and channel_bound("location", 0.1, 0.001) == 0.001
+    assert channel_bound("scale", 0.1, 0.001) == 0.0
