@@ -803,6 +803,16 @@ class COUCH_OT_bake_variants(_Operator):
         return {"FINISHED"}
 
 
+def _chair_objects(chair: bpy.types.Object | bpy.types.Collection | None) -> list[bpy.types.Object]:
+    """The objects a preview frames for the chair: the object (its children and instances count), or
+    a collection's objects that render."""
+    if chair is None:
+        return []
+    if isinstance(chair, bpy.types.Collection):
+        return [o for o in chair.all_objects if not o.hide_render]
+    return [chair]
+
+
 def chair_front(context: bpy.types.Context) -> tuple[float, float] | None:
     """The ground direction (x, y) the chair faces, for the preview camera: the front arrow when the
     markers belong to the chair (so a turned or flipped arrow turns the view), else the estimate;
@@ -832,9 +842,7 @@ class COUCH_OT_render_preview(_Operator):
         from .preview import render_preview
 
         s = settings(context)
-        chair = chair_owner(s)
-        chair_objects = list(chair.all_objects) if isinstance(chair, bpy.types.Collection) else [chair]
-        objects = [o for o in (*chair_objects, _alive(s.armature)) if o is not None]
+        objects = [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
         if not objects:
             raise UserError("Nothing to render: pick a chair (COUCH > Chair) and bake or pick an armature.")
         if not s.preview_path.strip():
@@ -863,9 +871,7 @@ class COUCH_OT_playblast(_Operator):
 
         s = settings(context)
         scene = context.scene
-        chair = chair_owner(s)
-        chair_objects = list(chair.all_objects) if isinstance(chair, bpy.types.Collection) else [chair]
-        objects = [o for o in (*chair_objects, _alive(s.armature)) if o is not None]
+        objects = [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
         if not objects:
             raise UserError(rpt_("Nothing to play: pick a chair (COUCH > Chair) and bake or pick an armature."))
         if not s.playblast_path.strip():

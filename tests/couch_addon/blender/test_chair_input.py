@@ -120,6 +120,8 @@ def test_a_collection_is_the_chair(addon: Any, monkeypatch: pytest.MonkeyPatch) 
     addon.chair_collection = coll
     check_estimate(addon)
     assert addon.seat_marker[ops.CHAIR_KEY] == "collection:ChairParts"
+    framed = ops._chair_objects(coll)                        # what the previews frame: not the helper
+    assert helper not in framed and len(framed) == len(coll.objects) - 1
     assert mesh_state() == markers_added(before)     # only the two markers
     addon.heatmap_samples = 8
     calls = []
