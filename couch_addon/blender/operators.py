@@ -803,6 +803,15 @@ class COUCH_OT_bake_variants(_Operator):
         return {"FINISHED"}
 
 
+def take_range(arm: bpy.types.Object | None) -> tuple[int, int] | None:
+    """The frames of the take the armature plays (its action's keyed range), None without one."""
+    ad = arm.animation_data if arm is not None else None
+    if ad is None or ad.action is None:
+        return None
+    first, last = ad.action.frame_range
+    return int(math.floor(first)), int(math.ceil(last))
+
+
 def _chair_objects(chair: bpy.types.Object | bpy.types.Collection | None) -> list[bpy.types.Object]:
     """The objects a preview frames for the chair: the object (its children and instances count), or
     a collection's objects that render."""
@@ -860,8 +869,8 @@ class COUCH_OT_render_preview(_Operator):
 
 
 class COUCH_OT_playblast(_Operator):
-    """Render the frame range fast with Workbench (solid shading) to an MP4 or a PNG sequence, from the preview
-    camera, to check a take's motion (Render preview's Cycles is for stills)"""
+    """Render the take the armature plays (else the scene's frame range) fast with Workbench (solid shading) to an
+    MP4 or a PNG sequence, from the preview camera, to check its motion (Render preview's Cycles is for stills)"""
 
     bl_idname = "couch.playblast"
     bl_label = "Playblast"
@@ -877,17 +886,19 @@ class COUCH_OT_playblast(_Operator):
         if not s.playblast_path.strip():
             raise UserError(rpt_("No playblast file: set COUCH > Bake & Preview > Playblast file (e.g. "
                                  "//couch_playblast.mp4)."))
-        frames = len(range(scene.frame_start, scene.frame_end + 1, max(1, int(s.playblast_step))))
+        first, last = take_range(_alive(s.armature)) or (scene.frame_start, scene.frame_end)
+        frames = len(range(first, last + 1, max(1, int(s.playblast_step))))
         t0 = time.perf_counter()
         try:
             files = playblast(scene, s.playblast_path, objects=objects, resolution=tuple(s.preview_resolution),
-                              frame_step=int(s.playblast_step), front=chair_front(context))
+                              frame_step=int(s.playblast_step), front=chair_front(context),
+                              frame_range=(first, last))
         except (ValueError, OSError, RuntimeError) as e:
             raise UserError(rpt_("Playblast failed: {}").format(e)) from e
         seconds = time.perf_counter() - t0
         where = files[0] if len(files) == 1 else rpt_("{} PNG files from {}").format(len(files), files[0])
         self.report({"INFO"}, rpt_("Playblast of {} frames ({}-{}) in {:.1f} s: {}").format(
-            frames, scene.frame_start, scene.frame_end, seconds, where))
+            frames, first, last, seconds, where))
         return {"FINISHED"}
 
 

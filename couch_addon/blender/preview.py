@@ -353,13 +353,15 @@ def _render(scene: bpy.types.Scene, **kwargs: Any) -> None:
 def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.types.Object],
                    resolution: tuple[int, int] = (480, 360), samples: int = 16, animation: bool = False,
                    frame: int | None = None, frame_step: int = 1,
-                   front: tuple[float, float] | None = None, engine: str = "CYCLES") -> list[str]:
+                   front: tuple[float, float] | None = None, engine: str = "CYCLES",
+                   frame_range: tuple[int, int] | None = None) -> list[str]:
     """Render `objects` (e.g. the chair and the body's armature) with Cycles on the CPU (or with
     `engine="WORKBENCH"`: solid shading, `samples` unused) and return
     the written files: one PNG of `frame` (default the current frame); with `animation`, the
     scene's frame range every `frame_step` frames as an MP4 (`filepath` ending in .mp4) or a PNG
     sequence (`filepath` is the prefix). `front`: the world ground direction (x, y) the chair
-    faces, the view is 3/4 from it (default: the first mesh object's -Y). Scene settings are
+    faces, the view is 3/4 from it (default: the first mesh object's -Y). `frame_range` (first,
+    last) animates those frames instead of the scene's range. Scene settings are
     restored and no objects are left."""
     objects = [o for o in objects if o is not None]
     if not objects:
@@ -385,6 +387,8 @@ def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.t
     made: list[bpy.types.ID] = []
     with _restored_settings(scene):
         try:
+            if animation and frame_range is not None:
+                scene.frame_start, scene.frame_end = int(frame_range[0]), int(frame_range[1])
             if animation:
                 frames = list(range(scene.frame_start, scene.frame_end + 1, max(1, int(frame_step))))
             else:
@@ -434,9 +438,9 @@ def render_preview(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.t
 
 def playblast(scene: bpy.types.Scene, filepath: str, *, objects: list[bpy.types.Object],
               resolution: tuple[int, int] = (480, 360), frame_step: int = 1,
-              front: tuple[float, float] | None = None) -> list[str]:
-    """A Workbench render of the scene's frame range (every `frame_step` frames): an MP4 for a
+              front: tuple[float, float] | None = None, frame_range: tuple[int, int] | None = None) -> list[str]:
+    """A Workbench render of `frame_range` (default: the scene's; every `frame_step` frames): an MP4 for a
     `filepath` ending in .mp4 (where FFmpeg is built in), else a PNG sequence; as `render_preview`
     for everything else. Returns the files written."""
     return render_preview(scene, filepath, objects=objects, resolution=resolution, animation=True,
-                          frame_step=frame_step, front=front, engine="WORKBENCH")
+                          frame_step=frame_step, front=front, engine="WORKBENCH", frame_range=frame_range)

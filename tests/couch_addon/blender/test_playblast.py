@@ -29,7 +29,7 @@ def test_playblast_writes_the_take_fast_and_restores_the_scene(addon: Any, tmp_p
     ready_scene(s, seconds=2.0)
     assert bpy.ops.couch.bake() == {"FINISHED"}
     scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 1, 60
+    scene.frame_start, scene.frame_end = 1, 250     # the take (frames 1-60) is what plays, not the scene range
     scene.frame_set(7)
     engine = scene.render.engine
     before, counts = settings(scene), data_counts()
