@@ -36,15 +36,25 @@ present descendant (L_j = G_ancestor^T G_j). The pelvis keys (rotation and locat
 `Bone.convert_local_to_pose`, so a parent bone above the pelvis (a `root` bone, at rest or posed
 but not animated) and the bone's Local Location option are honoured. Bones between mapped bones
 other than the pelvis's parent must stay at rest.
+
+Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
+(LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
+`distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
+within the angle and the pelvis within the distance of the full bake at every frame (each curve
+keeps its own keys). Bezier keys start from the linear reduction and get keys back where
+Blender's own evaluation of the curves (`FCurve.evaluate`) leaves the bound, until no frame does.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import bpy
 import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
 from mathutils import Euler, Matrix, Quaternion
 
+from ..core.key_reduction import add_worst, channel_bound, channel_error, first_share, keep_channel
 from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
 from .rig import find_rig, rest_frame, world_rotation_scale
 
@@ -53,6 +63,9 @@ TAKE_RIG_PROPERTY = "couch_take_rig"      # on a take: the name of the armature 
 TAKE_INFO_PROPERTY = "couch_take_info"    # on a take: what made it (chair, seed, style, seconds, fps)
 REPLACED_PROPERTY = "couch_replaced_on"   # on a user's action a bake replaced: the armature's name
 _EULER_ORDERS = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
+INTERPOLATIONS = ("LINEAR", "BEZIER", "CONSTANT")
+_INTERPOLATION_VALUE = {"CONSTANT": 0, "LINEAR": 1, "BEZIER": 2}   # Keyframe.interpolation's enum values
+_AUTO_CLAMPED = 4                                                  # Keyframe.handle_*_type AUTO_CLAMPED
 
 
 def _continuous(q: np.ndarray) -> np.ndarray:
@@ -116,16 +129,100 @@ def _pelvis_keys(arm: bpy.types.Object, name: str, rot_arm: np.ndarray, pos_arm:
     return quats, locs
 
 
+def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str) -> None:
+    """Replace the curve's keys by (x, y) with one interpolation (Bezier: auto-clamped handles)."""
+    pts = fc.keyframe_points
+    pts.clear()
+    n = len(x)
+    pts.add(n)
+    co = np.empty(2 * n)
+    co[0::2], co[1::2] = x, y
+    pts.foreach_set("co", co)
+    pts.foreach_set("interpolation", np.full(n, _INTERPOLATION_VALUE[interpolation], dtype=np.int32))
+    if interpolation == "BEZIER":
+        pts.foreach_set("handle_left_type", np.full(n, _AUTO_CLAMPED, dtype=np.int32))
+        pts.foreach_set("handle_right_type", np.full(n, _AUTO_CLAMPED, dtype=np.int32))
+    fc.update()
+
+
+def _reduce_channel(curves: list[bpy.types.FCurve], x: np.ndarray, y: np.ndarray, interpolation: str,
+                    tolerance: float, error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float) -> int:
+    """Key one channel's values y (N, C) at times x on its C curves with as few keys as keep it within
+    `tolerance` by `error` at every sample (`core.key_reduction.keep_channel`); returns the keys written."""
+    def write(keep: np.ndarray) -> None:
+        for i, fc in enumerate(curves):
+            _write_keys(fc, x[keep[:, i]], y[keep[:, i], i], interpolation)
+
+    if tolerance <= 0 or len(x) < 3:
+        write(np.ones(y.shape, bool))
+        return y.size
+    keep = keep_channel(x, y, tolerance, error, constant=interpolation == "CONSTANT", share=share)
+    write(keep)
+    # Bezier handles overshoot where a straight segment was enough: keys back there, until none does.
+    while interpolation == "BEZIER" and add_worst(
+            keep, error(np.array([[fc.evaluate(f) for fc in curves] for f in x]), y), tolerance):
+        write(keep)
+    return int(keep.sum())
+
+
+def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
+    co = np.empty(2 * len(fc.keyframe_points))
+    fc.keyframe_points.foreach_get("co", co)
+    return co[0::2].copy(), co[1::2].copy()
+
+
+def action_fcurves(action: bpy.types.Action) -> list[bpy.types.FCurve]:
+    """Every F-curve of a slotted action (all layers, strips and channelbags)."""
+    return [fc for layer in action.layers for strip in layer.strips for bag in strip.channelbags
+            for fc in bag.fcurves]
+
+
+def edit_curves(action: bpy.types.Action, interpolation: str = "LINEAR", angle_tolerance: float = 0.0,
+                distance_tolerance: float = 0.0, scale: float = 1.0) -> tuple[int, int]:
+    """Give every F-curve of `action` the `interpolation` and, with a tolerance above 0, only the keys
+    needed to stay within it of its present keys, channel by channel (the curves of one data path:
+    rotations within `angle_tolerance` radians per bone, locations within `distance_tolerance` m in
+    the world for an armature of world `scale`). Returns (keys kept, keys before). Run it on a full
+    bake: the bound is relative to its keys."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
+    channels: list[tuple[str, list[bpy.types.FCurve]]] = []
+    for bag in (bag for layer in action.layers for strip in layer.strips for bag in strip.channelbags):
+        paths: dict[str, list[bpy.types.FCurve]] = {}
+        for fc in bag.fcurves:
+            paths.setdefault(fc.data_path, []).append(fc)
+        channels += paths.items()
+    kept = total = 0
+    for path, curves in channels:
+        curves.sort(key=lambda fc: fc.array_index)
+        keys = [_curve_keys(fc) for fc in curves]
+        x = np.unique(np.concatenate([k[0] for k in keys]))
+        if all(len(k[0]) == len(x) for k in keys):
+            y = np.stack([k[1] for k in keys], -1)
+        else:    # curves keyed at different frames: their values at every frame any of them keys
+            y = np.array([[fc.evaluate(f) for fc in curves] for f in x])
+        prop = path.rpartition(".")[2]
+        total += sum(len(k[0]) for k in keys)
+        kept += _reduce_channel(curves, x, y, interpolation, channel_bound(prop, angle_tolerance, distance_tolerance),
+                                channel_error(prop, scale), first_share(prop))
+    return kept, total
+
+
 def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarray, frame_start: int = 1,
                 name: str = "COUCH_bake", bone_names: list[str | None] | None = None,
-                info: str = "", rest_fix: np.ndarray | None = None) -> bpy.types.Action:
+                info: str = "", rest_fix: np.ndarray | None = None, interpolation: str = "LINEAR",
+                angle_tolerance: float = 0.0, distance_tolerance: float = 0.0) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
     `bone_names` gives the bone per SMPL joint (None: the rig has none, skipped); by default
     `find_rig(arm).bone_names`. Synthesise for `find_rig(arm).body` so the rig's joints land where
     the motion puts them. `rest_fix` ((24, 3, 3), `find_rig(arm).rest_fix` for non-SMPL humanoids)
-    turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`)."""
+    turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`).
+    `interpolation` and the tolerances (radians, metres; 0: a key on every frame) as in `edit_curves`;
+    the action's ``couch_keys`` holds (keys kept, keys of the full bake)."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
     n_joints = local.shape[1]
     if bone_names is None:
@@ -139,7 +236,7 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     if names[0] is None:
         raise KeyError(f"armature {arm.name!r}: no pelvis bone given")
     t = len(local)
-    w_rot, _ = world_rotation_scale(arm)
+    w_rot, w_scale = world_rotation_scale(arm)
     c = rest_frame(arm, names + [None] * (len(JOINT_NAMES) - n_joints))
     present = [j for j, n in enumerate(names) if n is not None]
     rest_rot = np.array([np.array(arm.data.bones[names[j]].matrix_local)[:3, :3] for j in present])
@@ -178,22 +275,24 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     arm.animation_data.action_slot = slot
     bag = action_ensure_channelbag_for_slot(action, slot)
     frames = np.arange(frame_start, frame_start + t, dtype=np.float64)
+    counts = [0, 0]
 
     def key(path: str, values: np.ndarray, group: str) -> None:
-        for i in range(values.shape[1]):
-            fc = bag.fcurves.new(path, index=i, group_name=group)
-            fc.keyframe_points.add(t)
-            co = np.empty(2 * t)
-            co[0::2], co[1::2] = frames, values[:, i]
-            fc.keyframe_points.foreach_set("co", co)
-            fc.keyframe_points.foreach_set("interpolation", np.full(t, 1, dtype=np.int32))  # LINEAR
-            fc.update()
+        prop = path.rpartition(".")[2]
+        curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(values.shape[1])]
+        # The values as the F-curves store them (float32): the bound is against what a full bake keys.
+        y = values.astype(np.float32).astype(np.float64)
+        counts[0] += _reduce_channel(curves, frames, y, interpolation,
+                                     channel_bound(prop, angle_tolerance, distance_tolerance),
+                                     channel_error(prop, w_scale), first_share(prop))
+        counts[1] += t * values.shape[1]
 
     for k, j in enumerate(present):
         n = names[j]
         path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, quats[:, k])
         key(f'pose.bones["{n}"].{path}', values, n)
     key(f'pose.bones["{names[0]}"].location', root_loc, names[0])
+    action["couch_keys"] = counts
     scene = bpy.context.scene
     scene.frame_end = max(scene.frame_end, frame_start + t - 1)
     return action

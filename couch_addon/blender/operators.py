@@ -24,6 +24,7 @@ from typing import Any
 
 import bpy
 import numpy as np
+from bpy.app.translations import pgettext_rpt as rpt_
 from bpy.props import BoolProperty
 from mathutils import Matrix, Vector
 
@@ -55,21 +56,14 @@ def settings(context: bpy.types.Context) -> Any:
     return context.scene.couch
 
 
-def chair_world_mesh(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> tuple[np.ndarray, np.ndarray]:
-    """World-space vertices (N, 3) and triangles (M, 3) of an object's evaluated mesh (modifiers,
-    unapplied rotation/scale and parents included). Nothing is added to bpy.data."""
-    ob = obj.evaluated_get(depsgraph)
-    me = ob.to_mesh()
-    try:
-        me.calc_loop_triangles()
-        co = np.empty(len(me.vertices) * 3)
-        me.vertices.foreach_get("co", co)
-        tris = np.empty(len(me.loop_triangles) * 3, dtype=np.int32)
-        me.loop_triangles.foreach_get("vertices", tris)
-    finally:
-        ob.to_mesh_clear()
-    m = np.array(ob.matrix_world)
-    return co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3], tris.reshape(-1, 3).astype(np.int64)
+def chair_world_mesh(chair: bpy.types.Object | bpy.types.Collection, depsgraph: bpy.types.Depsgraph
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """World-space vertices (N, 3) and triangles (M, 3) of the chair's evaluated meshes joined
+    (an object with its children and instanced collections, or a collection; modifiers, unapplied
+    rotation/scale and parents included). Nothing is added to bpy.data."""
+    from .chair_source import mesh_parts, world_mesh
+
+    return world_mesh(mesh_parts(chair), depsgraph)
 
 
 def heading_of_object(obj: bpy.types.Object) -> float:
@@ -87,35 +81,60 @@ def _location(obj: bpy.types.Object) -> np.ndarray:
     return np.array(obj.matrix_world.translation)
 
 
-def _alive(obj: bpy.types.Object | None) -> bpy.types.Object | None:
-    """The object if it still exists in the file (a pointer can outlive a deleted object)."""
-    if obj is None:
+def _alive(idb: Any) -> Any:
+    """The object (or collection) if it still exists in the file (a pointer can outlive a deleted one)."""
+    if idb is None:
         return None
     try:
-        return obj if obj.name in bpy.data.objects and bpy.data.objects[obj.name] == obj else None
+        data = bpy.data.collections if isinstance(idb, bpy.types.Collection) else bpy.data.objects
+        return idb if idb.name in data and data[idb.name] == idb else None
     except ReferenceError:
         return None
 
 
-def _chair(s: Any) -> bpy.types.Object:
-    chair = _alive(s.chair)
+def chair_owner(s: Any) -> bpy.types.Object | bpy.types.Collection | None:
+    """What the user picked as the chair: the chair collection when one is set, else the chair object."""
+    return _alive(s.chair_collection) or _alive(s.chair)
+
+
+def chair_key(chair: bpy.types.Object | bpy.types.Collection) -> str:
+    """The name the markers record for their chair (a collection's is prefixed, objects' are plain)."""
+    return f"collection:{chair.name}" if isinstance(chair, bpy.types.Collection) else chair.name
+
+
+def _chair(s: Any) -> bpy.types.Object | bpy.types.Collection:
+    """The chosen chair, checked to hold at least one mesh. Raises UserError."""
+    from .chair_source import mesh_parts
+
+    chair = chair_owner(s)
     if chair is None:
-        raise UserError("No chair: pick the chair's mesh object in COUCH > Chair.")
-    if chair.type != "MESH":
-        raise UserError(f"'{chair.name}' is a {chair.type.lower()}, not a mesh: pick the chair's mesh object in "
-                        "COUCH > Chair (or convert it: Object > Convert > Mesh).")
-    return chair
+        raise UserError(rpt_("No chair: pick the chair in COUCH > Chair (a mesh, an empty with the chair's parts or "
+                             "its collection instanced, or a collection)."))
+    if mesh_parts(chair):
+        return chair
+    if isinstance(chair, bpy.types.Collection):
+        raise UserError(rpt_("The collection '{}' holds no mesh that renders: pick the collection the chair's meshes "
+                             "are in.").format(chair.name))
+    if chair.type == "EMPTY":
+        raise UserError(rpt_("'{}' is an empty with no mesh under it (no mesh children, no instanced collection "
+                             "with meshes): pick the chair's mesh, its parent empty or its collection "
+                             "instance.").format(chair.name))
+    kind = chair.type.lower() if chair.type != "MESH" else "mesh hidden from renders"
+    raise UserError(rpt_("'{}' is a {}, not a mesh: pick the chair's mesh object in COUCH > Chair (or convert it: "
+                         "Object > Convert > Mesh).").format(chair.name, kind))
 
 
-def markers_for(s: Any, chair: bpy.types.Object) -> tuple[bpy.types.Object | None, bpy.types.Object | None]:
+def markers_for(s: Any, chair: bpy.types.Object | bpy.types.Collection | None
+                ) -> tuple[bpy.types.Object | None, bpy.types.Object | None]:
     """The seat marker and front arrow when both exist and were made for this chair."""
     seat, front = _alive(s.seat_marker), _alive(s.front_marker)
-    if seat is None or front is None or seat.get(CHAIR_KEY) != chair.name:
+    if chair is None or seat is None or front is None or seat.get(CHAIR_KEY) != chair_key(chair):
         return None, None
     return seat, front
 
 
-def read_chair(context: bpy.types.Context, use_markers: bool = True) -> tuple[bpy.types.Object, ChairEstimate]:
+def read_chair(context: bpy.types.Context, use_markers: bool = True
+               ) -> tuple[bpy.types.Object | bpy.types.Collection, ChairEstimate]:
     """The chosen chair and its canonical frame: the estimate, overridden by the seat marker and
     front arrow when they belong to this chair. Raises UserError."""
     s = settings(context)
@@ -298,7 +317,7 @@ class COUCH_OT_estimate_chair(_Operator):
         front.parent = seat
         front.matrix_parent_inverse = Matrix.Identity(4)
         front.location, front.rotation_euler, front.scale = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
-        seat[CHAIR_KEY] = front[CHAIR_KEY] = chair.name
+        seat[CHAIR_KEY] = front[CHAIR_KEY] = chair_key(chair)
         s.seat_marker, s.front_marker = seat, front
         guess = "" if est.has_back else " (no backrest found: the front is a guess, turn the arrow if needed)"
         self.report({"INFO"}, f"Chair '{chair.name}': seat {est.seat_height:.2f} m high, "
@@ -377,7 +396,7 @@ class COUCH_OT_add_contacts(_Operator):
         return {"FINISHED"}
 
 
-def _closest_on_chair(context: bpy.types.Context, chair: bpy.types.Object
+def _closest_on_chair(context: bpy.types.Context, chair: bpy.types.Object | bpy.types.Collection
                       ) -> Callable[[np.ndarray], np.ndarray]:
     from mathutils.bvhtree import BVHTree
 
@@ -460,24 +479,66 @@ class COUCH_OT_heatmap(_Operator):
     remove: BoolProperty(name="Remove", default=False, description="Remove the heatmap instead of painting it")
 
     def run(self, context: bpy.types.Context) -> set[str]:
-        from .heatmap import paint_heatmap, remove_heatmap
+        from .heatmap import heat_contacts, paint_heatmap, remove_heatmap
 
         s = settings(context)
         if self.remove:
             chair = _chair(s)
-            if not remove_heatmap(chair):
-                raise UserError(f"'{chair.name}' has no contact heatmap to remove.")
-            self.report({"INFO"}, f"Removed the contact heatmap from '{chair.name}'")
+            removed = [obj.name for obj in _paintable_parts(chair)[0] if remove_heatmap(obj)]
+            if not removed:
+                raise UserError(rpt_("'{}' has no contact heatmap to remove.").format(chair.name))
+            self.report({"INFO"}, rpt_("Removed the contact heatmap from {}").format(
+                ", ".join(f"'{n}'" for n in removed)))
             return {"FINISHED"}
         chair, est = read_chair(context)
+        parts, skipped = _paintable_parts(chair)
+        if not parts:
+            raise UserError(skipped)
         field = chair_field(est)
         models = load_models(context)
+        texts = []
         try:
-            text = paint_heatmap(chair, models, field, est.pose, samples=int(s.heatmap_samples), seed=int(s.seed))
+            contacts = heat_contacts(models, field, est.pose, samples=int(s.heatmap_samples), seed=int(s.seed))
+            for obj in parts:
+                texts.append(paint_heatmap(obj, models, field, est.pose, samples=int(s.heatmap_samples),
+                                           seed=int(s.seed), contacts=contacts))
         except ValueError as e:
             raise UserError(f"Cannot paint the heatmap: {e}") from e
-        self.report({"INFO"}, text)
+        if skipped:
+            self.report({"WARNING"}, skipped)
+        self.report({"INFO"}, "; ".join(texts))
         return {"FINISHED"}
+
+
+def _paintable_parts(chair: bpy.types.Object | bpy.types.Collection) -> tuple[list[bpy.types.Object], str]:
+    """The chair's meshes the heatmap may write into, and a warning naming those it must not: linked
+    ones (the library owns them, a reload would drop the paint) and instanced ones (their data is
+    the collection's, shared with every instance)."""
+    from .chair_source import is_linked, mesh_parts
+
+    parts, linked, instanced = [], [], []
+    for obj, matrix in mesh_parts(chair):
+        if is_linked(obj) or is_linked(obj.data):
+            linked.append(obj)
+        elif not np.allclose(np.array(matrix), np.array(obj.matrix_world), atol=1e-9):
+            instanced.append(obj)
+        elif obj not in parts:
+            parts.append(obj)
+    notes = []
+    if linked:
+        libs = sorted({(o.library or o.data.library).filepath if (o.library or o.data.library) else "an override"
+                       for o in linked})
+        notes.append(rpt_("{} linked from {} (not editable here: make it local with Object > Relations > Make "
+                          "Local, or paint it in its library file)").format(
+            ", ".join(f"'{o.name}'" for o in linked), ", ".join(libs)))
+    if instanced:
+        notes.append(rpt_("{} instanced from a collection (their mesh is shared by every instance: use Object > "
+                          "Apply > Make Instances Real to paint this one)").format(
+            ", ".join(f"'{o.name}'" for o in instanced)))
+    text = ""
+    if notes:
+        text = rpt_("The contact heatmap is not written into {}.").format("; ".join(notes))
+    return parts, text
 
 
 # ---------------------------------------------------------------- body, bake, preview
@@ -530,6 +591,21 @@ class _Progress:
             self.workspace.status_text_set(None)
 
 
+def curve_options(s: Any) -> dict[str, Any]:
+    """The bake's curve settings (interpolation, and key reduction's tolerances when it is on)."""
+    on = bool(s.key_reduce)
+    return {"interpolation": str(s.key_interpolation),
+            "angle_tolerance": float(s.key_angle_tolerance) if on else 0.0,
+            "distance_tolerance": float(s.key_distance_tolerance) if on else 0.0}
+
+
+def _keys_note(actions: list[bpy.types.Action]) -> str:
+    """", 12% of the keys kept" after a reduced bake (nothing when every key was kept)."""
+    kept = sum(int(a.get("couch_keys", (0, 0))[0]) for a in actions)
+    total = sum(int(a.get("couch_keys", (0, 0))[1]) for a in actions)
+    return rpt_(", {:.0f}% of the keys kept").format(100.0 * kept / total) if total and kept < total else ""
+
+
 def scene_fps(scene: bpy.types.Scene) -> float:
     """The frame rate the scene plays at (fps / fps_base: 29.97 for NTSC), which the bake keys at."""
     return float(scene.render.fps) / float(scene.render.fps_base or 1.0)
@@ -578,14 +654,14 @@ class COUCH_OT_bake(_Operator):
         action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
                              name=f"COUCH_{chair.name}_{s.seed}", bone_names=names, rest_fix=rest_fix,
                              info=f"{chair.name}, seed {s.seed}, {s.style}, {float(s.seconds):g} s at {fps:g} fps"
-                                  f"{', stand up' if s.stand_up else ''}")
+                                  f"{', stand up' if s.stand_up else ''}", **curve_options(s))
         first, last = int(s.frame_start), int(s.frame_start) + len(pelvis) - 1
         scene.frame_start = min(scene.frame_start, first)
         scene.frame_end = max(scene.frame_end, last)
         s.armature = arm
         seconds = time.perf_counter() - t0
         self.report({"INFO"}, f"Baked {len(pelvis)} frames in {seconds:.1f} s onto '{arm.name}' "
-                              f"(action '{action.name}', frames {first}-{last} at {fps:g} fps)")
+                              f"(action '{action.name}', frames {first}-{last} at {fps:g} fps{_keys_note([action])})")
         seated = int(motion.events[1])
         if seated < 0 or seated >= motion.frames:
             need = (seated if seated >= 0 else motion.frames * 2) / motion.fps + 1.0
@@ -706,7 +782,7 @@ class COUCH_OT_bake_variants(_Operator):
                                        name=f"COUCH_{chair.name}_{s.seed}_v{k}", bone_names=names, rest_fix=rest_fix,
                                        info=f"{chair.name}, seed {s.seed}, variant {k}: {label}, {st}, "
                                             f"{float(s.seconds):g} s at {fps:g} fps"
-                                            f"{', stand up' if s.stand_up else ''}"))
+                                            f"{', stand up' if s.stand_up else ''}", **curve_options(s)))
         use_take(arm, actions[0])
         last = int(s.frame_start) + len(pelvis) - 1
         scene.frame_start = min(scene.frame_start, int(s.frame_start))
@@ -721,9 +797,48 @@ class COUCH_OT_bake_variants(_Operator):
         for a in actions:
             a["couch_sheet"] = image.name
         self.report({"INFO"}, f"Baked {count} takes in {time.perf_counter() - t0:.1f} s onto '{arm.name}' "
-                              f"({actions[0].name} .. {actions[-1].name}); contact sheet '{image.name}' at {path} "
+                              f"({actions[0].name} .. {actions[-1].name}{_keys_note(actions)}); "
+                              f"contact sheet '{image.name}' at {path} "
                               "(cells left to right, top to bottom, in take order)")
         return {"FINISHED"}
+
+
+def take_range(arm: bpy.types.Object | None) -> tuple[int, int] | None:
+    """The frames of the take the armature plays (its action's keyed range), None without one."""
+    ad = arm.animation_data if arm is not None else None
+    if ad is None or ad.action is None:
+        return None
+    first, last = ad.action.frame_range
+    return int(math.floor(first)), int(math.ceil(last))
+
+
+def _chair_objects(chair: bpy.types.Object | bpy.types.Collection | None) -> list[bpy.types.Object]:
+    """The objects a preview frames for the chair: the object (its children and instances count), or
+    a collection's objects that render."""
+    if chair is None:
+        return []
+    if isinstance(chair, bpy.types.Collection):
+        return [o for o in chair.all_objects if not o.hide_render]
+    return [chair]
+
+
+def chair_front(context: bpy.types.Context) -> tuple[float, float] | None:
+    """The ground direction (x, y) the chair faces, for the preview camera: the front arrow when the
+    markers belong to the chair (so a turned or flipped arrow turns the view), else the estimate;
+    None when there is no chair or it cannot be estimated."""
+    s = settings(context)
+    chair = chair_owner(s)
+    if chair is None:
+        return None
+    _, arrow = markers_for(s, chair)
+    if arrow is not None:
+        yaw = heading_of_object(arrow)
+    else:
+        try:
+            yaw = read_chair(context, use_markers=False)[1].yaw
+        except UserError:
+            return None
+    return (math.sin(yaw), -math.cos(yaw))
 
 
 class COUCH_OT_render_preview(_Operator):
@@ -736,7 +851,7 @@ class COUCH_OT_render_preview(_Operator):
         from .preview import render_preview
 
         s = settings(context)
-        objects = [o for o in (_alive(s.chair), _alive(s.armature)) if o is not None]
+        objects = [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
         if not objects:
             raise UserError("Nothing to render: pick a chair (COUCH > Chair) and bake or pick an armature.")
         if not s.preview_path.strip():
@@ -745,11 +860,45 @@ class COUCH_OT_render_preview(_Operator):
         try:
             files = render_preview(context.scene, s.preview_path, objects=objects,
                                    resolution=tuple(s.preview_resolution), samples=int(s.preview_samples),
-                                   animation=bool(s.preview_animation))
+                                   animation=bool(s.preview_animation), front=chair_front(context))
         except (ValueError, OSError) as e:
             raise UserError(f"Preview failed: {e}") from e
         where = files[0] if len(files) == 1 else f"{len(files)} files from {files[0]}" if files else "nothing"
         self.report({"INFO"}, f"Rendered {where} in {time.perf_counter() - t0:.1f} s")
+        return {"FINISHED"}
+
+
+class COUCH_OT_playblast(_Operator):
+    """Render the take the armature plays (else the scene's frame range) fast with Workbench (solid shading) to an
+    MP4 or a PNG sequence, from the preview camera, to check its motion (Render preview's Cycles is for stills)"""
+
+    bl_idname = "couch.playblast"
+    bl_label = "Playblast"
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from .preview import playblast
+
+        s = settings(context)
+        scene = context.scene
+        objects = [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
+        if not objects:
+            raise UserError(rpt_("Nothing to play: pick a chair (COUCH > Chair) and bake or pick an armature."))
+        if not s.playblast_path.strip():
+            raise UserError(rpt_("No playblast file: set COUCH > Bake & Preview > Playblast file (e.g. "
+                                 "//couch_playblast.mp4)."))
+        first, last = take_range(_alive(s.armature)) or (scene.frame_start, scene.frame_end)
+        frames = len(range(first, last + 1, max(1, int(s.playblast_step))))
+        t0 = time.perf_counter()
+        try:
+            files = playblast(scene, s.playblast_path, objects=objects, resolution=tuple(s.preview_resolution),
+                              frame_step=int(s.playblast_step), front=chair_front(context),
+                              frame_range=(first, last))
+        except (ValueError, OSError, RuntimeError) as e:
+            raise UserError(rpt_("Playblast failed: {}").format(e)) from e
+        seconds = time.perf_counter() - t0
+        where = files[0] if len(files) == 1 else rpt_("{} PNG files from {}").format(len(files), files[0])
+        self.report({"INFO"}, rpt_("Playblast of {} frames ({}-{}) in {:.1f} s: {}").format(
+            frames, first, last, seconds, where))
         return {"FINISHED"}
 
 
@@ -808,7 +957,8 @@ class COUCH_OT_use_take(_Operator):
 classes = (
     COUCH_OT_estimate_chair, COUCH_OT_flip_front, COUCH_OT_add_start, COUCH_OT_add_contacts,
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
-    COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_use_take, COUCH_OT_auto_map,
+    COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_playblast, COUCH_OT_use_take,
+    COUCH_OT_auto_map,
 )
 
 

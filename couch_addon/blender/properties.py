@@ -1,7 +1,9 @@
 """The add-on's settings: `Scene.couch` (one `CouchSettings` per scene) and the add-on preferences.
 
 Objects the settings point at:
-- `chair`: the chair mesh (any transform; its evaluated mesh in world space is what counts);
+- `chair`: the chair: a mesh, or an empty with the chair's parts as children or a collection
+  instanced (any transform; the evaluated meshes joined in world space are what count,
+  `chair_source.py`); `chair_collection`, when set, is the chair instead: all its meshes;
 - `seat_marker` / `front_marker`: the estimate made by Estimate chair, shown as two empties the
   user can move and turn: the seat marker (a circle on the seat top, its location = the seat
   centre) and the front arrow (a child of the seat marker, a single arrow lying flat that points
@@ -60,6 +62,15 @@ def _is_mesh(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "MESH"
 
 
+def _is_chair(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
+    """A mesh, or an empty with meshes under it (children, or an instanced collection)."""
+    if obj.type == "MESH":
+        return True
+    from .chair_source import mesh_parts
+
+    return obj.type == "EMPTY" and bool(mesh_parts(obj))
+
+
 def _is_armature(_self: bpy.types.PropertyGroup, obj: bpy.types.Object) -> bool:
     return obj.type == "ARMATURE"
 
@@ -77,8 +88,12 @@ class CouchBoneMapItem(bpy.types.PropertyGroup):
 
 class CouchSettings(bpy.types.PropertyGroup):
     chair: PointerProperty(
-        name="Chair", type=bpy.types.Object, poll=_is_mesh,
-        description="The chair mesh to sit on (any rotation, scale and origin; modifiers count)")
+        name="Chair", type=bpy.types.Object, poll=_is_chair,
+        description="The chair to sit on: a mesh (with its child meshes), an empty with the chair's parts as "
+                    "children, or a collection instance (any rotation, scale and origin; modifiers count)")
+    chair_collection: PointerProperty(
+        name="Chair collection", type=bpy.types.Collection,
+        description="A collection whose meshes together are the chair (used instead of Chair when set)")
     seat_marker: PointerProperty(
         name="Seat marker", type=bpy.types.Object, poll=_is_empty,
         description="Empty on the seat top at the seat centre (made by Estimate chair); move it to change "
@@ -146,6 +161,13 @@ class CouchSettings(bpy.types.PropertyGroup):
     preview_animation: BoolProperty(
         name="Animation", default=False,
         description="Render the whole frame range (an .mp4 path makes a movie) instead of the current frame")
+    playblast_path: StringProperty(
+        name="Playblast file", default="//couch_playblast.mp4", subtype="FILE_PATH",
+        description="Where Playblast writes: an .mp4 movie, or a PNG sequence prefix for any other name "
+                    "(// = next to the .blend file)")
+    playblast_step: IntProperty(
+        name="Step", default=1, min=1, max=100,
+        description="Playblast every this many frames (1: every frame)")
     bone_map: CollectionProperty(
         type=CouchBoneMapItem, name="Bone mapping",
         description="Which bone of the armature plays each SMPL joint (Auto-map fills it; used for this armature)")
@@ -167,6 +189,23 @@ class CouchSettings(bpy.types.PropertyGroup):
         name="Contact sheet", default="//couch_variants.png", subtype="FILE_PATH",
         description="Where Bake variants writes the contact sheet PNG (// = next to the .blend file; an unsaved "
                     "file uses the temp folder)")
+    key_interpolation: EnumProperty(
+        name="Interpolation", default="LINEAR",
+        items=[("LINEAR", "Linear", "Straight lines between keys (a key on every frame reproduces the synthesis)"),
+               ("BEZIER", "Bezier", "Smooth curves with auto-clamped handles, easiest to edit by hand"),
+               ("CONSTANT", "Constant", "Stepped keys (blocking): each key holds until the next")],
+        description="Interpolation of the baked keys")
+    key_reduce: BoolProperty(
+        name="Reduce keys", default=False,
+        description="Keep only the keys needed to stay within the tolerances below of the full bake (easier to "
+                    "edit); off: a key on every frame")
+    key_angle_tolerance: FloatProperty(
+        name="Rotation tolerance", default=0.0017453292519943296, min=0.0, max=0.17453292519943295,
+        subtype="ANGLE", precision=2, step=1,
+        description="With Reduce keys: how far any bone's rotation may move from the full bake, at any frame")
+    key_distance_tolerance: FloatProperty(
+        name="Distance tolerance", default=0.001, min=0.0, max=0.1, unit="LENGTH", subtype="DISTANCE",
+        precision=4, description="With Reduce keys: how far the pelvis may move from the full bake, at any frame")
     heatmap_samples: IntProperty(
         name="Heatmap samples", default=256, min=1, max=4096,
         description="ContactNet samples the contact heatmap is made of")
