@@ -25,14 +25,13 @@ from . import features as F
 from . import sensors
 from .nets import Models
 from .rollout import (
+    INPUT_CLIP,
     PIVOT_FRAME,
     SEATED_STYLES,
     Motion,
     Scene,
     Track,
-    clip_to_data,
     is_baseline,
-    pelvis_on_root,
     phase_clock,
     plan_track,
     standing_state,
@@ -50,13 +49,15 @@ from .skeleton import (
 )
 
 _T = TypeVar("_T")
-_HANDS = [JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"]]
+_HANDS = slice(JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"] + 1)     # the palms, 22 and 23
 _FEET = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
+assert _HANDS.stop - _HANDS.start == 2
 _KEYS = len(F.CONTROL_OFFSETS)
 _FADE = np.linspace(1.0, 0.0, _KEYS)[:, None]
 _LINE = np.linspace(1.0, 0.0, _KEYS)[None, :, None, None]
 _OUT = F.POSENET_OUTPUT
 _J, _PHI, _LABELS = _OUT.slice("J"), _OUT.slice("Phi"), _OUT.slice("contacts")
+_PELVIS_XY = slice(_J.start, _J.start + 2)   # rollout.pelvis_on_root
 _IN = F.POSENET_INPUT
 _XJ, _XT, _XG, _XPHI, _XC, _XI, _XE = (_IN.slice(b) for b in ("J", "T", "G", "Phi", "C", "I", "E"))
 _CHUNK = 32     # frames of track-only inputs computed at once (bounds their memory: 110 kB a frame a scene)
@@ -127,14 +128,18 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     tr = _Tracks.of(tracks, PIVOT_FRAME + 1)
     baseline = is_baseline(models)
     use_control = not baseline and models.controlnet is not None
+    total = int(frame_l.max())
+    contacts = np.stack([s.contacts for s in scenes])            # (N, 2, 3), NaN rows: no contact
+    contacts0 = np.nan_to_num(contacts)
+    per_frame = _FrameTables.of(tr, tracks, contacts, total)
 
-    # The state of every scene, as rollout.State holds it for one.
+    # The state of every scene, as rollout.State holds it for one. The root and yaw are the track's
+    # (per_frame), and J is PoseNet's own from the second frame on, so only the joints (for the palms)
+    # and the first frame's J inputs are kept here.
     init = [standing_state(b, t.xy[0], float(t.yaw[0])) for b, t in zip(body_l, tracks, strict=True)]
     joints = np.stack([s.joints for s in init])                  # (N, 24, 3)
-    glob = np.stack([s.glob_rot for s in init])                  # (N, 22, 3, 3)
-    prev = np.stack([s.prev_joints for s in init])
-    root = np.stack([s.root for s in init])
-    yaw = np.array([s.yaw for s in init])
+    j_first = F.joint_block(joints, np.stack([s.glob_rot for s in init]), np.stack([s.root for s in init]),
+                            np.array([s.yaw for s in init]), np.stack([s.prev_joints for s in init]))
     phase, sitting = np.zeros(n), np.zeros(n, bool)
     history = np.zeros((n, PIVOT_FRAME + 1, 2))                  # the hands' last 31 local phases
     control = np.zeros((n, F.CONTROL_SIZE), np.float32)          # ControlNet's last C+
@@ -145,18 +150,14 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         ch, cc = cstate.h.copy(), cstate.c.copy()
     offsets = np.stack([b.offsets for b in body_l])
     floor_foot = np.array([b.rest_joints[_FEET[0], 2] for b in body_l])
-    contacts = np.stack([s.contacts for s in scenes])            # (N, 2, 3), NaN rows: no contact
-    has_contact = ~np.isnan(contacts[:, :, 0])
-    contacts0 = np.nan_to_num(contacts)
-    stand_start = np.array([t.stand_start if t.stand_start is not None else -1 for t in tracks])
     groups = _sensor_groups(scenes)
     clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
+    x_lo, x_hi = _clip_bounds(models)
 
-    total = int(frame_l.max())
     rec = {"joints": np.empty((n, total, 24, 3)), "glob_rot": np.empty((n, total, NUM_NET_JOINTS, 3, 3)),
-           "local_rot": np.empty((n, total, 24, 3, 3)), "root": np.empty((n, total, 3)), "yaw": np.empty((n, total)),
-           "phase": np.empty((n, total)), "hand_phase": np.empty((n, total, 2)), "sitting": np.empty((n, total), bool),
-           "labels": np.empty((n, total, F.CONTACT_LABEL_SIZE), np.float32)}
+           "local_rot": np.empty((n, total, 24, 3, 3)), "root": per_frame.root[:, 1:total + 1],
+           "yaw": per_frame.yaw[:, 1:total + 1], "phase": np.empty((n, total)), "hand_phase": np.empty((n, total, 2)),
+           "sitting": np.empty((n, total), bool), "labels": np.empty((n, total, F.CONTACT_LABEL_SIZE), np.float32)}
     x_static = np.empty(0)
     chunk_start = 0
     for i in range(total):
@@ -172,30 +173,31 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         k = i - chunk_start
         if k + 1 == x_static.shape[1]:
             chunk_start = i + 1
-        r_root, r_yaw = root[rows], yaw[rows]
-        # --- which hands ControlNet drives (rollout.control_active)
-        near = np.linalg.norm((tr.goal_pos[rows_a, i] - r_root)[:, :2], axis=-1) < F.CONTROL_RADIUS
-        seat_goal = (stand_start[rows] < 0) | (i < stand_start[rows])
-        active = has_contact[rows] & (near & seat_goal)[:, None]
-        any_active = active.any(1)
+        # --- which hands ControlNet drives (rollout.control_active): from the track alone
+        active = per_frame.active[rows, i]
+        rot_i = per_frame.rot[rows, i]
+        hands = joints[rows, _HANDS]
         # --- ControlNet (rollout.controlnet_step) on the scenes it drives
-        c_prev, c_prev_ok = control[rows].copy(), has_control[rows].copy()
-        step = any_active & use_control
+        c_prev, c_prev_ok = control[rows], has_control[rows]
+        step = active.any(1) if use_control else np.zeros(a, bool)
         new_phase = np.zeros((a, 2))
         if step.any():
-            sel = rows_a[step]
-            act = active[step]
-            rel = (joints[sel][:, _HANDS] - contacts0[sel])[:, None] * _LINE           # (S, 7, 2, 3)
-            line = np.einsum("fji,fkhj->fkhi", rot_z(yaw[sel]), rel)
-            line = np.where(act[:, None, :, None], np.nan_to_num(line), 0.0).transpose(0, 2, 1, 3).reshape(len(sel), -1)
-            keys = np.zeros((len(sel), len(F.TRAJ_OFFSETS), 2))
+            c_prev, c_prev_ok = c_prev.copy(), c_prev_ok.copy()
+            every = bool(step.all())
+            sel: slice | np.ndarray = rows if every else rows_a[step]
+            act = active if every else active[step]
+            m = a if every else len(sel)
+            rel = (hands if every else joints[sel, _HANDS]) - contacts0[sel]
+            line = np.einsum("fji,fkhj->fkhi", rot_i if every else rot_i[step], rel[:, None] * _LINE)
+            line = np.where(act[:, None, :, None], line, 0.0).transpose(0, 2, 1, 3).reshape(m, -1)
+            keys = np.zeros((m, len(F.TRAJ_OFFSETS), 2))
             keys[:, :PIVOT_FRAME // 5 + 1] = history[sel, ::5]
-            fut = control[sel, 42:].reshape(len(sel), 2, _KEYS).transpose(0, 2, 1)[:, 1:]
+            fut = control[sel, 42:].reshape(m, 2, _KEYS).transpose(0, 2, 1)[:, 1:]
             keys[:, PIVOT_FRAME // 5 + 1:] = np.where(has_control[sel][:, None, None], fut, 0.0)
-            window = np.where(act[:, None, :], keys, 0.0).transpose(0, 2, 1).reshape(len(sel), -1)
+            window = np.where(act[:, None, :], keys, 0.0).transpose(0, 2, 1).reshape(m, -1)
             state = type(cstate)(ch[:, sel], cc[:, sel])
             c, state = models.controlnet.step(np.concatenate([line, window], 1), state)
-            c = _mask(c, act)
+            c = np.where(per_frame.mask[rows, i] if every else per_frame.mask[sel, i], c, np.float32(0.0))
             ch[:, sel], cc[:, sel] = state.h, state.c
             control[sel], has_control[sel] = c, True
             new_phase[step] = np.clip(c[:, 42::_KEYS], 0, 1)
@@ -203,27 +205,23 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         history[rows, -1] = new_phase
         # --- X_i (rollout.posenet_input): the track's parts precomputed, then J, Phi and C
         x = x_static[:, k].copy()
-        hands = joints[rows][:, _HANDS]
         if baseline:
-            rel = np.swapaxes(rot_z(r_yaw), -1, -2) @ np.swapaxes(hands - contacts0[rows], -1, -2)
+            rel = np.swapaxes(rot_i, -1, -2) @ np.swapaxes(hands - contacts0[rows], -1, -2)
             x[:, _XC] = F.baseline_control(np.swapaxes(rel, -1, -2), active)
         else:
             # C_i: the plan made one frame earlier, or this frame's on the first one, else zero.
-            fresh = ~c_prev_ok & step
-            c_in = np.where(fresh[:, None], control[rows], c_prev)
-            x[:, _XC] = _anchor(_mask(c_in, active), hands, contacts0[rows], r_yaw, active, c_prev_ok | step)
-        if i > 0:
-            x[:, _XJ] = net_j[rows]
-        else:
-            x[:, _XJ] = F.joint_block(joints[rows], glob[rows], r_root, r_yaw, prev[rows])
+            fresh = step & ~c_prev_ok
+            c_in = np.where(fresh[:, None], control[rows], c_prev) if fresh.any() else c_prev
+            x[:, _XC] = _anchor(np.where(per_frame.mask[rows, i], c_in, np.float32(0.0)), hands, contacts0[rows],
+                                rot_i, active, c_prev_ok | step)
+        x[:, _XJ] = net_j[rows] if i > 0 else j_first[rows]
         x[:, _XPHI] = F.phase_block(phase[rows])
-        y = pelvis_on_root(models.posenet(clip_to_data(models, x)))
+        np.maximum(x, x_lo, out=x)                               # rollout.clip_to_data
+        np.minimum(x, x_hi, out=x)
+        y = models.posenet(x)
+        y[:, _PELVIS_XY] = 0.0                                   # rollout.pelvis_on_root
         # --- to frame i+1 (rollout.apply_output)
-        nxt = np.minimum(i + 1, tr.length[rows] - 1)
-        n_root = np.zeros((a, 3))
-        n_root[:, :2] = tr.xy[rows_a, nxt]
-        n_yaw = tr.yaw[rows_a, nxt]
-        rot = rot_z(n_yaw)
+        n_root, rot = per_frame.root[rows, i + 1], per_frame.rot[rows, i + 1]
         j = y[:, _J].reshape(a, NUM_NET_JOINTS, 12)
         pelvis = (j[:, 0, None, :3] @ np.swapaxes(rot, -1, -2))[:, 0] + n_root
         glob22 = rot[:, None] @ sixd_to_matrix(j[:, :, 3:9])
@@ -236,14 +234,13 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         lift = np.where(sitting[rows], 1.0 - phase[rows], 1.0)
         shift = (floor_foot[rows] - j_new[:, _FEET, 2].min(1)) * lift
         j_new[..., 2] += shift[:, None]
-        nj = y[:, _J].copy()
+        nj = y[:, _J]
         nj.reshape(a, NUM_NET_JOINTS, 12)[:, :, 2] += shift.astype(np.float32)[:, None]
-        prev[rows], joints[rows], glob[rows] = joints[rows], j_new, g_new[:, :NUM_NET_JOINTS]
-        root[rows], yaw[rows] = n_root, n_yaw
+        joints[rows] = j_new
         net_j[rows] = nj
         for key, v in (("joints", j_new), ("glob_rot", g_new[:, :NUM_NET_JOINTS]), ("local_rot", local),
-                       ("root", n_root), ("yaw", n_yaw), ("phase", phase[rows]), ("hand_phase", history[rows, -1]),
-                       ("sitting", sitting[rows]), ("labels", y[:, _LABELS])):
+                       ("phase", phase[rows]), ("hand_phase", new_phase), ("sitting", sitting[rows]),
+                       ("labels", y[:, _LABELS])):
             rec[key][rows, i] = v
         if progress is not None and ((i + 1) % F.FPS == 0 or i + 1 == total):
             progress((i + 1) / total)
@@ -251,6 +248,44 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     for o, t in zip(out, tracks, strict=True):
         o["events"] = np.array([t.sit_start, t.seated, t.stand_start or -1, t.stood or -1])
     return out
+
+
+@dataclass
+class _FrameTables:
+    """What the track alone decides at every frame i, for every scene, computed before the loop:
+    the root (on the track) and its yaw and rotation, which hands ControlNet drives (the root's
+    distance to the goal, rollout.control_active) and the matching mask of C's 56 numbers. Index
+    i + 1 is frame i's next root (rollout.apply_output)."""
+
+    root: np.ndarray        # (N, T + 1, 3), z = 0
+    yaw: np.ndarray         # (N, T + 1)
+    rot: np.ndarray         # (N, T + 1, 3, 3) rot_z(yaw)
+    active: np.ndarray      # (N, T + 1, 2) bool
+    mask: np.ndarray        # (N, T + 1, 56) bool: C's entries of the driven hands
+
+    @classmethod
+    def of(cls, tr: _Tracks, tracks: list[Track], contacts: np.ndarray, total: int) -> _FrameTables:
+        n = len(tracks)
+        root = np.zeros((n, total + 1, 3))
+        root[..., :2] = tr.xy[:, :total + 1]
+        yaw = tr.yaw[:, :total + 1].copy()
+        near = np.linalg.norm((tr.goal_pos[:, :total + 1] - root)[..., :2], axis=-1) < F.CONTROL_RADIUS
+        stand = np.array([t.stand_start if t.stand_start is not None else -1 for t in tracks])
+        frame = np.arange(total + 1)
+        seat_goal = (stand[:, None] < 0) | (frame[None] < stand[:, None])
+        active = ~np.isnan(contacts[:, None, :, 0]) & (near & seat_goal)[..., None]
+        hand = np.zeros((2, F.CONTROL_SIZE), bool)
+        for h in range(2):
+            hand[h, h * 21:(h + 1) * 21] = hand[h, 42 + h * _KEYS:42 + (h + 1) * _KEYS] = True
+        mask = (active[..., :, None] & hand).any(-2)
+        return cls(root, yaw, rot_z(yaw), active, mask)
+
+
+def _clip_bounds(models: Models) -> tuple[np.ndarray, np.ndarray]:
+    """rollout.clip_to_data's bounds, computed once: x_mean -/+ INPUT_CLIP standard deviations."""
+    nrm = models.posenet.norm
+    std = 1.0 / nrm.x_inv_std
+    return nrm.x_mean - INPUT_CLIP * std, nrm.x_mean + INPUT_CLIP * std
 
 
 def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], rows: np.ndarray, i0: int,
@@ -284,29 +319,23 @@ def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], ro
     return x
 
 
-def _mask(control: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """rollout._mask_control for rows: a hand that is not driven gets a zero C."""
-    out = control.copy()
-    for h in range(2):
-        off = ~active[:, h]
-        out[off, h * 21:(h + 1) * 21] = 0.0
-        out[off, 42 + h * 7:42 + (h + 1) * 7] = 0.0
-    return out
-
-
-def _anchor(control: np.ndarray, hands: np.ndarray, contacts: np.ndarray, yaw: np.ndarray, active: np.ndarray,
+def _anchor(control: np.ndarray, hands: np.ndarray, contacts: np.ndarray, rot: np.ndarray, active: np.ndarray,
             float32: np.ndarray) -> np.ndarray:
-    """rollout._anchor_control for rows (C's key 0 on the palm now); `float32` marks the rows whose C
-    came from ControlNet (float32, so the corrected keys are rounded to float32 as there) rather
-    than the float64 zeros."""
+    """rollout._anchor_control for rows (C's key 0 on the palm now; `rot` is rot_z of the root's
+    yaw); `float32` marks the rows whose C came from ControlNet (float32, so the corrected keys are
+    rounded to float32 as there) rather than the float64 zeros. Hands that are not driven keep
+    their (masked, zero) keys."""
     out = control.astype(np.float64)
     if not active.any():
         return out
-    rel = (hands - contacts) @ rot_z(yaw)                                  # (A, 2, 3) in the root frame
+    rel = (hands - contacts) @ rot                                         # (A, 2, 3) in the root frame
     keys = out[:, :42].reshape(len(out), 2, _KEYS, 3)
-    moved = keys + np.where(active[:, :, None, None], (rel[:, :, None, :] - keys[:, :, :1]) * _FADE, 0.0)
-    moved = np.where(float32[:, None, None, None], moved.astype(np.float32).astype(np.float64), moved)
-    keys[:] = np.where(active[:, :, None, None], moved, keys)
+    moved = keys + (rel[:, :, None, :] - keys[:, :, :1]) * _FADE
+    if float32.all():
+        moved = moved.astype(np.float32).astype(np.float64)
+    elif float32.any():
+        moved = np.where(float32[:, None, None, None], moved.astype(np.float32).astype(np.float64), moved)
+    keys[:] = moved if active.all() else np.where(active[:, :, None, None], moved, keys)
     return out
 
 

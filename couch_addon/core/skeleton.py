@@ -170,27 +170,45 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.
 
 def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray,
                               ) -> tuple[np.ndarray, np.ndarray]:
-    """`forward_kinematics` with one numpy call per depth of the tree (9) instead of one per joint
+    """`forward_kinematics` with one numpy call per depth of the tree (8) instead of one per joint
     (23): the same products, for the rollout's per-frame FK where the call overhead dominates.
+    Each depth's joints are a contiguous range in SMPL's order, so the products write straight into
+    views (no gathers); the bone vectors of all joints are one call once the rotations are known.
     local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3)."""
     b, n = local_rot.shape[:2]
     glob_r = np.empty_like(local_rot)
     glob_p = np.empty((b, n, 3), dtype=local_rot.dtype)
     glob_r[:, 0] = local_rot[:, 0]
+    levels = _LEVELS[n]
+    for joints, parents in levels:
+        np.matmul(glob_r[:, parents], local_rot[:, joints], out=glob_r[:, joints])
+    bones = np.matmul(glob_r[:, PARENTS[1:n]], offsets[:, 1:, :, None])[..., 0]      # (B, J - 1, 3)
     glob_p[:, 0] = root_pos
-    for joints, parents in _LEVELS[n]:
-        pr = glob_r[:, parents]
-        glob_r[:, joints] = pr @ local_rot[:, joints]
-        glob_p[:, joints] = glob_p[:, parents] + (pr @ offsets[:, joints, :, None])[..., 0]
+    for joints, parents in levels:
+        np.add(glob_p[:, parents], bones[:, joints.start - 1:joints.stop - 1], out=glob_p[:, joints])
     return glob_r, glob_p
 
 
-def _levels(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _levels(n: int) -> list[tuple[slice, slice | np.ndarray]]:
+    """Per depth of the tree: its joints (a slice: SMPL numbers joints depth by depth) and their
+    parents (a slice where they are consecutive or all one joint, else indices)."""
     depth = [0] * n
     for j in range(1, n):
         depth[j] = depth[PARENTS[j]] + 1
-    return [(np.array(js), np.array([PARENTS[j] for j in js]))
-            for d in range(1, max(depth) + 1) if (js := [j for j in range(n) if depth[j] == d])]
+    out: list[tuple[slice, slice | np.ndarray]] = []
+    for d in range(1, max(depth) + 1):
+        js = [j for j in range(n) if depth[j] == d]
+        if js != list(range(js[0], js[-1] + 1)):
+            raise ValueError("joints are not numbered depth by depth")
+        ps = [int(PARENTS[j]) for j in js]
+        if len(set(ps)) == 1:
+            par: slice | np.ndarray = slice(ps[0], ps[0] + 1)            # broadcast over the level
+        elif ps == list(range(ps[0], ps[0] + len(ps))):
+            par = slice(ps[0], ps[0] + len(ps))
+        else:
+            par = np.array(ps)
+        out.append((slice(js[0], js[-1] + 1), par))
+    return out
 
 
 def global_to_local(glob_rot: np.ndarray) -> np.ndarray:
