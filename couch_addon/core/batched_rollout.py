@@ -51,8 +51,10 @@ from .skeleton import (
 _T = TypeVar("_T")
 _HANDS = slice(JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"] + 1)     # the palms, 22 and 23
 _FEET = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
-assert _HANDS.stop - _HANDS.start == 2
+_WRISTS = slice(int(PARENTS[_HANDS.start]), int(PARENTS[_HANDS.start + 1]) + 1)
+assert _HANDS == slice(22, 24) and _WRISTS == slice(20, 22)
 _KEYS = len(F.CONTROL_OFFSETS)
+_PAST = PIVOT_FRAME // 5 + 1     # trajectory keys up to the pivot (the phase window's past)
 _FADE = np.linspace(1.0, 0.0, _KEYS)[:, None]
 _LINE = np.linspace(1.0, 0.0, _KEYS)[None, :, None, None]
 _OUT = F.POSENET_OUTPUT
@@ -187,16 +189,19 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             sel: slice | np.ndarray = rows if every else rows_a[step]
             act = active if every else active[step]
             m = a if every else len(sel)
+            # ControlNet's input, hand by hand (zero for a hand it does not drive): the straight
+            # line palm -> contact at the 7 keys, then the phase window (the past from the
+            # history, the future from its own last plan).
+            x_c = np.zeros((m, F.CONTROLNET_INPUT.size))
             rel = (hands if every else joints[sel, _HANDS]) - contacts0[sel]
             line = np.einsum("fji,fkhj->fkhi", rot_i if every else rot_i[step], rel[:, None] * _LINE)
-            line = np.where(act[:, None, :, None], line, 0.0).transpose(0, 2, 1, 3).reshape(m, -1)
-            keys = np.zeros((m, len(F.TRAJ_OFFSETS), 2))
-            keys[:, :PIVOT_FRAME // 5 + 1] = history[sel, ::5]
-            fut = control[sel, 42:].reshape(m, 2, _KEYS).transpose(0, 2, 1)[:, 1:]
-            keys[:, PIVOT_FRAME // 5 + 1:] = np.where(has_control[sel][:, None, None], fut, 0.0)
-            window = np.where(act[:, None, :], keys, 0.0).transpose(0, 2, 1).reshape(m, -1)
+            np.copyto(x_c[:, :42].reshape(m, 2, _KEYS, 3), line.transpose(0, 2, 1, 3), where=act[:, :, None, None])
+            window = x_c[:, 42:].reshape(m, 2, len(F.TRAJ_OFFSETS))
+            np.copyto(window[:, :, :_PAST], history[sel, ::5].transpose(0, 2, 1), where=act[:, :, None])
+            np.copyto(window[:, :, _PAST:], control[sel, 42:].reshape(m, 2, _KEYS)[:, :, 1:],
+                      where=(act & has_control[sel][:, None])[:, :, None])
             state = type(cstate)(ch[:, sel], cc[:, sel])
-            c, state = models.controlnet.step(np.concatenate([line, window], 1), state)
+            c, state = models.controlnet.step(x_c, state)
             c = np.where(per_frame.mask[rows, i] if every else per_frame.mask[sel, i], c, np.float32(0.0))
             ch[:, sel], cc[:, sel] = state.h, state.c
             control[sel], has_control[sel] = c, True
@@ -212,8 +217,8 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             # C_i: the plan made one frame earlier, or this frame's on the first one, else zero.
             fresh = step & ~c_prev_ok
             c_in = np.where(fresh[:, None], control[rows], c_prev) if fresh.any() else c_prev
-            x[:, _XC] = _anchor(np.where(per_frame.mask[rows, i], c_in, np.float32(0.0)), hands, contacts0[rows],
-                                rot_i, active, c_prev_ok | step)
+            x[:, _XC] = np.where(per_frame.mask[rows, i], c_in, np.float32(0.0))
+            _anchor(x[:, _XC], hands, contacts0[rows], rot_i, active, c_prev_ok | step)
         x[:, _XJ] = net_j[rows] if i > 0 else j_first[rows]
         x[:, _XPHI] = F.phase_block(phase[rows])
         np.maximum(x, x_lo, out=x)                               # rollout.clip_to_data
@@ -224,8 +229,10 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         n_root, rot = per_frame.root[rows, i + 1], per_frame.rot[rows, i + 1]
         j = y[:, _J].reshape(a, NUM_NET_JOINTS, 12)
         pelvis = (j[:, 0, None, :3] @ np.swapaxes(rot, -1, -2))[:, 0] + n_root
-        glob22 = rot[:, None] @ sixd_to_matrix(j[:, :, 3:9])
-        local = global_to_local(np.concatenate([glob22, glob22[:, [PARENTS[22], PARENTS[23]]]], 1))
+        glob = np.empty((a, 24, 3, 3))                           # the palms (22, 23) turn with the wrists
+        np.matmul(rot[:, None], sixd_to_matrix(j[:, :, 3:9]), out=glob[:, :NUM_NET_JOINTS])
+        glob[:, NUM_NET_JOINTS:] = glob[:, _WRISTS]
+        local = global_to_local(glob)
         for kk, r in enumerate(rows_a):
             ck = clocks[r]
             ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r])
@@ -285,7 +292,8 @@ def _clip_bounds(models: Models) -> tuple[np.ndarray, np.ndarray]:
     """rollout.clip_to_data's bounds, computed once: x_mean -/+ INPUT_CLIP standard deviations."""
     nrm = models.posenet.norm
     std = 1.0 / nrm.x_inv_std
-    return nrm.x_mean - INPUT_CLIP * std, nrm.x_mean + INPUT_CLIP * std
+    lo, hi = nrm.x_mean - INPUT_CLIP * std, nrm.x_mean + INPUT_CLIP * std
+    return lo.astype(np.float64), hi.astype(np.float64)     # exact; X is float64 (no mixed-type loop)
 
 
 def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], rows: np.ndarray, i0: int,
@@ -312,31 +320,38 @@ def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], ro
         ids = [where[s] for s in g if s in where]
         if ids:
             sc = scenes[g[0]]
-            cub, cyl = sensors.sense(sc.field, sc.bounds, sc.chair_pose, p_root.reshape(a, m, 3)[ids].reshape(-1, 3),
-                                     p_yaw.reshape(a, m)[ids].reshape(-1))
+            # Seated (and standing still) the root does not move, and variants share their seat:
+            # each distinct root and yaw is sensed once (a frame's I and E depend on nothing else).
+            pose_rows = np.concatenate([p_root.reshape(a, m, 3)[ids].reshape(-1, 3),
+                                        p_yaw.reshape(a, m)[ids].reshape(-1, 1)], 1)
+            distinct, back = np.unique(pose_rows, axis=0, return_inverse=True)
+            cub, cyl = sensors.sense(sc.field, sc.bounds, sc.chair_pose, distinct[:, :3], distinct[:, 3])
+            back = back.reshape(-1)
+            cub, cyl = cub[back], cyl[back]
             x[ids, :, _XI] = cub.reshape(len(ids), m, -1)
             x[ids, :, _XE] = cyl.reshape(len(ids), m, -1)
     return x
 
 
-def _anchor(control: np.ndarray, hands: np.ndarray, contacts: np.ndarray, rot: np.ndarray, active: np.ndarray,
-            float32: np.ndarray) -> np.ndarray:
-    """rollout._anchor_control for rows (C's key 0 on the palm now; `rot` is rot_z of the root's
-    yaw); `float32` marks the rows whose C came from ControlNet (float32, so the corrected keys are
-    rounded to float32 as there) rather than the float64 zeros. Hands that are not driven keep
-    their (masked, zero) keys."""
-    out = control.astype(np.float64)
+def _anchor(c: np.ndarray, hands: np.ndarray, contacts: np.ndarray, rot: np.ndarray, active: np.ndarray,
+            float32: np.ndarray) -> None:
+    """rollout._anchor_control for rows, in place on C (A, 56) float64 (C's key 0 on the palm now;
+    `rot` is rot_z of the root's yaw); `float32` marks the rows whose C came from ControlNet (float32,
+    so the corrected keys are rounded to float32 as there) rather than the float64 zeros. Hands that
+    are not driven keep their (masked, zero) keys."""
     if not active.any():
-        return out
+        return
     rel = (hands - contacts) @ rot                                         # (A, 2, 3) in the root frame
-    keys = out[:, :42].reshape(len(out), 2, _KEYS, 3)
+    keys = c[:, :42].reshape(len(c), 2, _KEYS, 3)                          # a view into c
     moved = keys + (rel[:, :, None, :] - keys[:, :, :1]) * _FADE
     if float32.all():
         moved = moved.astype(np.float32).astype(np.float64)
     elif float32.any():
         moved = np.where(float32[:, None, None, None], moved.astype(np.float32).astype(np.float64), moved)
-    keys[:] = moved if active.all() else np.where(active[:, :, None, None], moved, keys)
-    return out
+    if active.all():
+        keys[:] = moved
+    else:
+        np.copyto(keys, moved, where=active[:, :, None, None])
 
 
 # ---------------------------------------------------------------- variants (the add-on's "Bake variants")

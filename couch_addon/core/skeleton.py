@@ -216,7 +216,7 @@ def global_to_local(glob_rot: np.ndarray) -> np.ndarray:
     local = np.empty_like(glob_rot)
     n = glob_rot.shape[-3]
     local[..., 0, :, :] = glob_rot[..., 0, :, :]
-    local[..., 1:, :, :] = np.swapaxes(glob_rot[..., PARENTS[1:n], :, :], -1, -2) @ glob_rot[..., 1:, :, :]
+    np.matmul(np.swapaxes(glob_rot[..., PARENTS[1:n], :, :], -1, -2), glob_rot[..., 1:, :, :], out=local[..., 1:, :, :])
     return local
 
 
@@ -297,33 +297,41 @@ def matrix_to_6d(m: np.ndarray) -> np.ndarray:
     return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
 
 
+def _norm3(v: np.ndarray) -> np.ndarray:
+    """|v| over the last axis, keepdims: np.linalg.norm's own arithmetic without its Python layers."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=True))
+
+
 def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any 6 numbers give a valid rotation (a zero first
     column falls back to +X, a second column parallel to the first to the axis least aligned).
-    The fallbacks are only computed where needed and the cross product is written out: the same
-    numbers as the plain formulas, a third of the numpy calls (the rollout calls this every frame)."""
+    The fallbacks are only computed where needed, the columns are written in place and the cross
+    product is written out: the same numbers as the plain formulas, a fraction of the numpy calls
+    (the rollout calls this every frame, where the calls' overhead is its cost)."""
     d6 = np.asarray(d6, dtype=np.float64)
     a_raw = d6[..., 0:3]
-    na = np.linalg.norm(a_raw, axis=-1, keepdims=True)
-    if (na < 1e-9).any():
+    na = _norm3(a_raw)
+    if na.min() < 1e-9:
         a_raw = np.where(na < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
-        na = np.linalg.norm(a_raw, axis=-1, keepdims=True)
-    a = a_raw / np.maximum(na, 1e-12)
-    b_raw = d6[..., 3:6] - np.sum(a * d6[..., 3:6], -1, keepdims=True) * a
-    nb = np.linalg.norm(b_raw, axis=-1, keepdims=True)
-    if (nb < 1e-9).any():
+        na = _norm3(a_raw)
+    out = np.empty(d6.shape[:-1] + (3, 3))
+    a = out[..., 0]
+    np.divide(a_raw, np.maximum(na, 1e-12), out=a)
+    b_in = d6[..., 3:6]
+    b_raw = b_in - np.add.reduce(a * b_in, axis=-1, keepdims=True) * a
+    nb = _norm3(b_raw)
+    if nb.min() < 1e-9:
         fallback = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
         fallback = fallback - np.sum(a * fallback, -1, keepdims=True) * a
         b_raw = np.where(nb < 1e-9, fallback, b_raw)
-        nb = np.linalg.norm(b_raw, axis=-1, keepdims=True)
-    b = b_raw / np.maximum(nb, 1e-12)
-    out = np.empty(a.shape + (3,))
-    out[..., 0], out[..., 1] = a, b
+        nb = _norm3(b_raw)
+    b = out[..., 1]
+    np.divide(b_raw, np.maximum(nb, 1e-12), out=b)
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out[..., 0, 2] = a1 * b2 - a2 * b1               # a x b, as np.cross computes it
-    out[..., 1, 2] = a2 * b0 - a0 * b2
-    out[..., 2, 2] = a0 * b1 - a1 * b0
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0, 2])           # a x b, as np.cross computes it
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1, 2])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2, 2])
     return out
 
 
