@@ -156,15 +156,19 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
     x_lo, x_hi = _clip_bounds(models)
 
-    rec = {"joints": np.empty((n, total, 24, 3)), "glob_rot": np.empty((n, total, NUM_NET_JOINTS, 3, 3)),
+    # The recording; while every scene runs, FK writes straight into it (glob_rot keeps all 24
+    # joints until the end).
+    rec = {"joints": np.empty((n, total, 24, 3)), "glob_rot": np.empty((n, total, 24, 3, 3)),
            "local_rot": np.empty((n, total, 24, 3, 3)), "root": per_frame.root[:, 1:total + 1],
            "yaw": per_frame.yaw[:, 1:total + 1], "phase": np.empty((n, total)), "hand_phase": np.empty((n, total, 2)),
            "sitting": np.empty((n, total), bool), "labels": np.empty((n, total, F.CONTACT_LABEL_SIZE), np.float32)}
     x_static = np.empty(0)
     chunk_start = 0
+    all_rows, all_running = np.arange(n), int(frame_l.min())
+    step_any = per_frame.active.any(-1) & use_control              # (N, T + 1): ControlNet runs
     for i in range(total):
         # Every scene still running: a slice (views, no copies) while all are.
-        rows_a = np.arange(n) if frame_l.min() > i else np.flatnonzero(frame_l > i)
+        rows_a = all_rows if i < all_running else np.flatnonzero(frame_l > i)
         rows: slice | np.ndarray = slice(None) if len(rows_a) == n else rows_a
         a = len(rows_a)
         if i == chunk_start or x_static.shape[0] != a:
@@ -181,7 +185,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         hands = joints[rows, _HANDS]
         # --- ControlNet (rollout.controlnet_step) on the scenes it drives
         c_prev, c_prev_ok = control[rows], has_control[rows]
-        step = active.any(1) if use_control else np.zeros(a, bool)
+        step = step_any[rows, i]
         new_phase = np.zeros((a, 2))
         if step.any():
             c_prev, c_prev_ok = c_prev.copy(), c_prev_ok.copy()
@@ -205,7 +209,10 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             c = np.where(per_frame.mask[rows, i] if every else per_frame.mask[sel, i], c, np.float32(0.0))
             ch[:, sel], cc[:, sel] = state.h, state.c
             control[sel], has_control[sel] = c, True
-            new_phase[step] = np.clip(c[:, 42::_KEYS], 0, 1)
+            if every:
+                new_phase[:] = np.clip(c[:, 42::_KEYS], 0, 1)
+            else:
+                new_phase[step] = np.clip(c[:, 42::_KEYS], 0, 1)
         history[rows, :-1] = history[rows, 1:]
         history[rows, -1] = new_phase
         # --- X_i (rollout.posenet_input): the track's parts precomputed, then J, Phi and C
@@ -220,7 +227,9 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             x[:, _XC] = np.where(per_frame.mask[rows, i], c_in, np.float32(0.0))
             _anchor(x[:, _XC], hands, contacts0[rows], rot_i, active, c_prev_ok | step)
         x[:, _XJ] = net_j[rows] if i > 0 else j_first[rows]
-        x[:, _XPHI] = F.phase_block(phase[rows])
+        ph = phase[rows]                                          # F.phase_block, written in place
+        ang = 2 * np.pi * ph
+        x[:, _XPHI.start], x[:, _XPHI.start + 1], x[:, _XPHI.start + 2] = ph, np.sin(ang), np.cos(ang)
         np.maximum(x, x_lo, out=x)                               # rollout.clip_to_data
         np.minimum(x, x_hi, out=x)
         y = models.posenet(x)
@@ -232,12 +241,14 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         glob = np.empty((a, 24, 3, 3))                           # the palms (22, 23) turn with the wrists
         np.matmul(rot[:, None], sixd_to_matrix(j[:, :, 3:9]), out=glob[:, :NUM_NET_JOINTS])
         glob[:, NUM_NET_JOINTS:] = glob[:, _WRISTS]
-        local = global_to_local(glob)
+        direct = isinstance(rows, slice)
+        local = global_to_local(glob, out=rec["local_rot"][:, i] if direct else None)
         for kk, r in enumerate(rows_a):
             ck = clocks[r]
             ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r])
             phase[r], sitting[r] = ck.phase, ck.sitting
-        g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows])
+        g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows],
+                                                 out=(rec["glob_rot"][:, i], rec["joints"][:, i]) if direct else None)
         lift = np.where(sitting[rows], 1.0 - phase[rows], 1.0)
         shift = (floor_foot[rows] - j_new[:, _FEET, 2].min(1)) * lift
         j_new[..., 2] += shift[:, None]
@@ -245,13 +256,15 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         nj.reshape(a, NUM_NET_JOINTS, 12)[:, :, 2] += shift.astype(np.float32)[:, None]
         joints[rows] = j_new
         net_j[rows] = nj
-        for key, v in (("joints", j_new), ("glob_rot", g_new[:, :NUM_NET_JOINTS]), ("local_rot", local),
-                       ("phase", phase[rows]), ("hand_phase", new_phase), ("sitting", sitting[rows]),
+        if not direct:
+            rec["joints"][rows, i], rec["glob_rot"][rows, i], rec["local_rot"][rows, i] = j_new, g_new, local
+        for key, v in (("phase", phase[rows]), ("hand_phase", new_phase), ("sitting", sitting[rows]),
                        ("labels", y[:, _LABELS])):
             rec[key][rows, i] = v
         if progress is not None and ((i + 1) % F.FPS == 0 or i + 1 == total):
             progress((i + 1) / total)
-    out = [{key: v[k, :f] for key, v in rec.items()} for k, f in enumerate(frame_l)]
+    rec["glob_rot"] = rec["glob_rot"][:, :, :NUM_NET_JOINTS]
+    out = [{key: np.ascontiguousarray(v[k, :f]) for key, v in rec.items()} for k, f in enumerate(frame_l)]
     for o, t in zip(out, tracks, strict=True):
         o["events"] = np.array([t.sit_start, t.seated, t.stand_start or -1, t.stood or -1])
     return out

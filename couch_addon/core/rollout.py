@@ -290,11 +290,17 @@ def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple
         if track.stood is not None and nxt >= track.stood:
             return _walk_phase(predicted), False
         clock = 1.0 - (nxt - track.stand_start) / (STAND_SECONDS * F.FPS)
-        return float(np.clip(min(predicted[0], clock, st.phase), 0.0, 1.0)), True
+        return _clip(float(min(predicted[0], clock, st.phase)), 0.0, 1.0), True
     if nxt >= track.sit_start:
         clock = (nxt - track.sit_start) / (SIT_SECONDS * F.FPS)
-        return float(np.clip(max(predicted[0], clock, st.phase if st.sitting else 0.0), 0.0, 1.0)), True
+        return _clip(float(max(predicted[0], clock, st.phase if st.sitting else 0.0)), 0.0, 1.0), True
     return _walk_phase(predicted), False
+
+
+def _clip(v: float, lo: float, hi: float) -> float:
+    """float(np.clip(v, lo, hi)) for a Python float, NaN included, without numpy's scalar overhead
+    (the rollout calls this every frame)."""
+    return lo if v < lo else hi if v > hi else v
 
 
 _PELVIS_XY = F.POSENET_OUTPUT.slice("J").start + np.arange(2)
@@ -342,9 +348,10 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
 def _walk_phase(phi: np.ndarray) -> float:
     """The walk cycle from the predicted (Phi, sin, cos): the angle gives the cycle, the raw value
     picks the side of the wrap (so an idle 0 does not read as 0.99)."""
-    angle = (np.arctan2(phi[1], phi[2]) / (2 * np.pi)) % 1.0
-    best = min((angle, angle - 1.0), key=lambda c: abs(c - phi[0]))
-    return float(np.clip(best, 0.0, 1.0 - 1e-6))
+    angle = (float(np.arctan2(phi[1], phi[2])) / (2 * np.pi)) % 1.0    # the angle in phi's float32
+    p0 = float(phi[0])
+    best = angle - 1.0 if abs(angle - 1.0 - p0) < abs(angle - p0) else angle    # min(..., key=): ties, NaN
+    return _clip(best, 0.0, 1.0 - 1e-6)
 
 
 def controlnet_step(models: Models, st: State, scene: Scene, active: np.ndarray) -> State:

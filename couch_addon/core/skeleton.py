@@ -169,15 +169,18 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.
 
 
 def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray,
-                              ) -> tuple[np.ndarray, np.ndarray]:
+                              out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """`forward_kinematics` with one numpy call per depth of the tree (8) instead of one per joint
     (23): the same products, for the rollout's per-frame FK where the call overhead dominates.
     Each depth's joints are a contiguous range in SMPL's order, so the products write straight into
     views (no gathers); the bone vectors of all joints are one call once the rotations are known.
-    local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3)."""
+    local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3); `out`: (B, J, 3, 3) and (B, J, 3)
+    arrays to write the result into (e.g. views of a recording)."""
     b, n = local_rot.shape[:2]
-    glob_r = np.empty_like(local_rot)
-    glob_p = np.empty((b, n, 3), dtype=local_rot.dtype)
+    if out is None:
+        glob_r, glob_p = np.empty_like(local_rot), np.empty((b, n, 3), dtype=local_rot.dtype)
+    else:
+        glob_r, glob_p = out
     glob_r[:, 0] = local_rot[:, 0]
     levels = _LEVELS[n]
     for joints, parents in levels:
@@ -211,9 +214,10 @@ def _levels(n: int) -> list[tuple[slice, slice | np.ndarray]]:
     return out
 
 
-def global_to_local(glob_rot: np.ndarray) -> np.ndarray:
-    """Inverse of the rotation part of FK: local = parent_global^T @ global (all joints in one call)."""
-    local = np.empty_like(glob_rot)
+def global_to_local(glob_rot: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of the rotation part of FK: local = parent_global^T @ global (all joints in one call);
+    written into `out` when given."""
+    local = np.empty_like(glob_rot) if out is None else out
     n = glob_rot.shape[-3]
     local[..., 0, :, :] = glob_rot[..., 0, :, :]
     np.matmul(np.swapaxes(glob_rot[..., PARENTS[1:n], :, :], -1, -2), glob_rot[..., 1:, :, :], out=local[..., 1:, :, :])
