@@ -82,21 +82,35 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, cell: float) -> tuple[
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     keys = np.floor((v - v.min(0)) / cell).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    _, inv, counts = _unique_rows(keys, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
     merged = np.zeros((len(counts), 3))
     np.add.at(merged, inv, v)
     merged /= counts[:, None]
     nf = inv[f]
     nf = nf[(nf[:, 0] != nf[:, 1]) & (nf[:, 1] != nf[:, 2]) & (nf[:, 0] != nf[:, 2])]
-    _, first = np.unique(np.sort(nf, axis=1), axis=0, return_index=True)
+    _, first = _unique_rows(np.sort(nf, axis=1), return_index=True)
     return merged, nf[np.sort(first)]
+
+
+def _unique_rows(keys: np.ndarray, **kwargs: bool) -> tuple[np.ndarray, ...]:
+    """np.unique(keys, axis=0, **kwargs) for (N, 3) non-negative integers: the rows packed into one
+    int64 each (in the same lexicographic order), which sorts ~10x faster than rows; the same
+    results (uniques as rows, indices, inverse, counts)."""
+    span = keys.max(0) + 1 if len(keys) else np.ones(3, np.int64)
+    if len(keys) == 0 or keys.min() < 0 or float(np.prod(span.astype(np.float64))) >= 2.0 ** 62:
+        return np.unique(keys, axis=0, **kwargs)
+    packed = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    out = np.unique(packed, **kwargs)
+    rows = np.stack([out[0] // (span[1] * span[2]), out[0] // span[2] % span[1], out[0] % span[2]], 1)
+    return (rows, *out[1:])
 
 
 # ---------------------------------------------------------------- exact kernels
 
-def point_triangle_dist2(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """Squared distance from points p (P, 3) to triangles tri (P, 12) row by row (Ericson's regions).
+def closest_offsets(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """p minus its closest point on the triangle, (P, 3), for points p (P, 3) and triangles tri
+    (P, 12) row by row (Ericson's regions).
 
     tri rows are (a, ab, ac, |ab|^2, |ac|^2, ab.ac); the closest point is a + v ab + w ac.
     """
@@ -131,7 +145,12 @@ def point_triangle_dist2(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
         v, w = np.where(m, 1.0, v), np.where(m, 0.0, w)
         m = (d1 <= 0) & (d2 <= 0)                                   # vertex a
         v, w = np.where(m, 0.0, v), np.where(m, 0.0, w)
-    q = ap - v[:, None] * ab - w[:, None] * ac
+    return ap - v[:, None] * ab - w[:, None] * ac
+
+
+def point_triangle_dist2(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Squared distance from points p (P, 3) to triangles tri (P, 12) row by row (`closest_offsets`)."""
+    q = closest_offsets(p, tri)
     return np.einsum("ij,ij->i", q, q)
 
 
@@ -146,6 +165,16 @@ def pair_distances(points: np.ndarray, tri: np.ndarray, pp: np.ndarray, pt: np.n
     for s in range(0, len(pp), chunk):
         out[s:s + chunk] = point_triangle_dist2(points[pp[s:s + chunk]], tri[pt[s:s + chunk]])
     return np.sqrt(out, out=out)
+
+
+def pair_offsets(points: np.ndarray, tri: np.ndarray, pp: np.ndarray, pt: np.ndarray,
+                 chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+    """`pair_distances` and the offsets from each pair's closest point to its point ((N, 3),
+    `closest_offsets`), in chunks that keep numpy's temporaries in cache."""
+    q = np.empty((len(pp), 3))
+    for s in range(0, len(pp), chunk):
+        q[s:s + chunk] = closest_offsets(points[pp[s:s + chunk]], tri[pt[s:s + chunk]])
+    return np.sqrt(np.einsum("ij,ij->i", q, q)), q
 
 
 def solid_angles(p: np.ndarray, va: np.ndarray, vb: np.ndarray, vc: np.ndarray) -> np.ndarray:
@@ -168,51 +197,78 @@ def solid_angles(p: np.ndarray, va: np.ndarray, vb: np.ndarray, vc: np.ndarray) 
 
 # ---------------------------------------------------------------- the grid passes
 
+_OCTANTS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+_TOP_BLOCKS = 64        # about this many top-level blocks; each tests every triangle
+_SLACK = 1e-9           # m: the culling bounds' allowance for rounding (distances are ~0.01-1 m)
+
+
 def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
     """Exact unsigned distance at every grid node, by octree culling of (block, triangle) pairs.
 
-    A block of 2^l nodes (centre c, radius r) keeps triangle t only if d_t(c) <= d_min(c) + 2 r:
-    no other triangle can be nearest to a node inside it. Blocks halve down to single nodes.
-    Top-level blocks are processed in batches of about _BATCH_NODES nodes so memory stays
-    bounded for dense meshes (whose far nodes keep many near-equidistant triangles).
+    Blocks of 2^l nodes halve down to single nodes; a child block keeps triangle t only if t can be
+    the nearest triangle of one of its nodes p. From the parent's centre c, where t's distance d_t(c)
+    and closest point are exact: d_t is convex (distance to a convex set), so d_t(p) >= d_t(c) +
+    g_t . (p - c) with g_t its gradient at c, and the nearest triangle's closest point x bounds every
+    node's distance from above, d(p) <= |p - x|; both are taken at the child's worst node (a corner
+    of its cube of nodes).
+    Every node's nearest triangle survives, so each node's distance is the minimum of the same exact
+    point-triangle distances as without culling (the same numbers), while dense meshes, whose far
+    nodes see many near-equidistant triangles, test a few per node instead of dozens (`MeshField`
+    builds a 2.4k-triangle chair in about a fifth of the time the plain 2 r test took).
+    Top-level blocks are processed in batches of about _BATCH_NODES nodes so memory stays bounded.
     """
     nf = len(tri)
-    top = 3   # top level: few enough blocks x triangles to test them all
-    while top < 10 and np.prod(-(-n // 2 ** top)) * nf > 1_500_000:
+    top = 0
+    while top < 10 and np.prod(-(-n // 2 ** top)) > _TOP_BLOCKS:
         top += 1
     tops = np.stack(np.meshgrid(*[np.arange(-(-k // 2 ** top)) for k in n], indexing="ij"),
                     -1).reshape(-1, 3)
-    octants = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
     out = np.empty(tuple(n))
     per_batch = max(1, _BATCH_NODES // 8 ** top)
     for start in range(0, len(tops), per_batch):
         coords = tops[start:start + per_batch]
         pb = np.repeat(np.arange(len(coords)), nf)
         pt = np.tile(np.arange(nf), len(coords))
-        level = top
-        while True:
-            size = 2 ** level
-            centres = lo + h * (coords * size + (size - 1) / 2.0)
-            r = h * (size - 1) / 2.0 * math.sqrt(3.0)
-            d = pair_distances(centres, tri, pb, pt)
-            dmin = np.minimum.reduceat(d, np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]]))
-            if level == 0:
-                break
-            keep = d <= dmin[pb] + 2 * r + 1e-9
-            pb, pt = pb[keep], pt[keep]
-            counts = np.bincount(pb, minlength=len(coords))
-            first = np.cumsum(counts) - counts
-            child = (coords[:, None, :] * 2 + octants[None]).reshape(-1, 3)
-            parent = np.repeat(np.arange(len(coords)), 8)
-            valid = np.all(child * 2 ** (level - 1) < n, axis=1)
-            child, parent = child[valid], parent[valid]
-            cnt = counts[parent]
-            pb = np.repeat(np.arange(len(child)), cnt)
-            pt = pt[np.arange(cnt.sum()) + np.repeat(first[parent] - (np.cumsum(cnt) - cnt), cnt)]
-            coords = child
-            level -= 1
+        for level in range(top, 0, -1):
+            coords, pb, pt = _cull_to_children(tri, lo, n, h, level, coords, pb, pt)
+        d = pair_distances(lo + h * coords.astype(np.float64), tri, pb, pt)
+        dmin = np.minimum.reduceat(d, np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]]))
         out[coords[:, 0], coords[:, 1], coords[:, 2]] = dmin
     return out
+
+
+def _cull_to_children(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, level: int, coords: np.ndarray,
+                      pb: np.ndarray, pt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of `grid_distances`: blocks of 2^level nodes (`coords`, with their candidate pairs
+    (block pb, triangle pt), sorted by block) -> their children and each child's candidates."""
+    size, half = 2 ** level, 2 ** (level - 1)
+    centres = lo + h * (coords * size + (size - 1) / 2.0)
+    d, q = pair_offsets(centres, tri, pb, pt)
+    starts = np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]])
+    nearest = np.minimum.reduceat(d, starts)
+    hit = np.flatnonzero(d == nearest[pb])
+    first = hit[np.r_[True, pb[hit[1:]] != pb[hit[:-1]]]]                 # each block's nearest pair
+    x = centres - q[first]                                                # a point on the mesh per block
+    e = h * (half - 1) / 2.0                                              # a child's nodes: its centre +- e
+    off = (_OCTANTS * 2.0 - 1.0) * (h * half / 2.0)                       # child centre - parent centre
+    child = coords[:, None, :] * 2 + _OCTANTS[None]                       # (B, 8, 3)
+    # Upper bound: the farthest node of the child from x (a corner of its cube of nodes).
+    gap = np.abs(centres[:, None] + off[None] - x[:, None]) + e
+    upper = np.sqrt(np.einsum("bki,bki->bk", gap, gap)) + _SLACK
+    upper[~np.all(child * half < n, axis=-1)] = -np.inf                   # children beyond the grid: none
+    # Lower bound: the tangent plane d_t + g_t . (p - c) at the child's lowest node, d_t + g_t . off
+    # - e |g_t|_1; where d_t = 0 the gradient is undefined and d_t - |p - c| is used.
+    flat = d > 0
+    g = np.zeros_like(q)
+    np.divide(q, d[:, None], out=g, where=flat[:, None])
+    base = np.where(flat, d - e * np.abs(g).sum(1), -(np.linalg.norm(off[0]) + e * math.sqrt(3.0)))
+    keep = (g @ off.T) <= upper[pb] - base[:, None]                      # (P, 8)
+    k_of, p_of = np.nonzero(keep.T)                                       # child-major: grouped by child
+    cid = k_of * len(coords) + pb[p_of]
+    used = np.zeros(8 * len(coords), bool)
+    used[cid] = True
+    kk, bb = np.divmod(np.flatnonzero(used), len(coords))
+    return child[bb, kk], (np.cumsum(used) - 1)[cid], pt[p_of]
 
 
 def ray_inside(va: np.ndarray, vb: np.ndarray, vc: np.ndarray, orientation: np.ndarray,
