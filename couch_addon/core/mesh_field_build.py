@@ -200,6 +200,7 @@ def solid_angles(p: np.ndarray, va: np.ndarray, vb: np.ndarray, vc: np.ndarray) 
 _OCTANTS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 _TOP_BLOCKS = 64        # about this many top-level blocks; each tests every triangle
 _SLACK = 1e-9           # m: the culling bounds' allowance for rounding (distances are ~0.01-1 m)
+_GRADIENT_MIN = 1e-6    # m: closer than this to a triangle, its distance's gradient is not trusted
 
 
 def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
@@ -229,18 +230,38 @@ def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> 
         coords = tops[start:start + per_batch]
         pb = np.repeat(np.arange(len(coords)), nf)
         pt = np.tile(np.arange(nf), len(coords))
+        lower = np.full(len(pb), -np.inf)
         for level in range(top, 0, -1):
-            coords, pb, pt = _cull_to_children(tri, lo, n, h, level, coords, pb, pt)
-        d = pair_distances(lo + h * coords.astype(np.float64), tri, pb, pt)
-        dmin = np.minimum.reduceat(d, np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]]))
-        out[coords[:, 0], coords[:, 1], coords[:, 2]] = dmin
+            coords, pb, pt, lower = _cull_to_children(tri, lo, n, h, level, coords, pb, pt)
+        out[coords[:, 0], coords[:, 1], coords[:, 2]] = _node_distances(lo + h * coords.astype(np.float64), tri,
+                                                                        pb, pt, lower)
     return out
 
 
+def _node_distances(nodes: np.ndarray, tri: np.ndarray, pb: np.ndarray, pt: np.ndarray,
+                    lower: np.ndarray) -> np.ndarray:
+    """Each node's distance: the minimum over its candidate pairs (node pb, triangle pt, sorted by
+    node), given a lower bound of each pair's distance. The candidate with the lowest bound is
+    measured first; only those whose bound does not exceed that distance are measured too, so
+    the minimum is the same number with about one point-triangle distance per node."""
+    starts = np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]])
+    low = np.minimum.reduceat(lower, starts)
+    hit = np.flatnonzero(lower == low[pb])
+    first = hit[np.r_[True, pb[hit[1:]] != pb[hit[:-1]]]]                 # lowest bound of each node
+    dmin = pair_distances(nodes, tri, pb[first], pt[first])
+    rest = lower <= dmin[pb] + _SLACK
+    rest[first] = False
+    if rest.any():
+        d = pair_distances(nodes, tri, pb[rest], pt[rest])
+        np.minimum.at(dmin, pb[rest], d)
+    return dmin
+
+
 def _cull_to_children(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, level: int, coords: np.ndarray,
-                      pb: np.ndarray, pt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      pb: np.ndarray, pt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One step of `grid_distances`: blocks of 2^level nodes (`coords`, with their candidate pairs
-    (block pb, triangle pt), sorted by block) -> their children and each child's candidates."""
+    (block pb, triangle pt), sorted by block) -> their children, each child's candidates, and a
+    lower bound of each candidate's distance from any node of its child."""
     size, half = 2 ** level, 2 ** (level - 1)
     centres = lo + h * (coords * size + (size - 1) / 2.0)
     d, q = pair_offsets(centres, tri, pb, pt)
@@ -257,18 +278,20 @@ def _cull_to_children(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, 
     upper = np.sqrt(np.einsum("bki,bki->bk", gap, gap)) + _SLACK
     upper[~np.all(child * half < n, axis=-1)] = -np.inf                   # children beyond the grid: none
     # Lower bound: the tangent plane d_t + g_t . (p - c) at the child's lowest node, d_t + g_t . off
-    # - e |g_t|_1; where d_t = 0 the gradient is undefined and d_t - |p - c| is used.
-    flat = d > 0
+    # - e |g_t|_1. Where c is (numerically) on the triangle, the gradient is undefined or rounding
+    # noise, and d_t - |p - c| is used.
+    flat = d > _GRADIENT_MIN
     g = np.zeros_like(q)
     np.divide(q, d[:, None], out=g, where=flat[:, None])
     base = np.where(flat, d - e * np.abs(g).sum(1), -(np.linalg.norm(off[0]) + e * math.sqrt(3.0)))
-    keep = (g @ off.T) <= upper[pb] - base[:, None]                      # (P, 8)
+    lower = g @ off.T + base[:, None]                                     # (P, 8)
+    keep = lower <= upper[pb]
     k_of, p_of = np.nonzero(keep.T)                                       # child-major: grouped by child
     cid = k_of * len(coords) + pb[p_of]
     used = np.zeros(8 * len(coords), bool)
     used[cid] = True
     kk, bb = np.divmod(np.flatnonzero(used), len(coords))
-    return child[bb, kk], (np.cumsum(used) - 1)[cid], pt[p_of]
+    return child[bb, kk], (np.cumsum(used) - 1)[cid], pt[p_of], lower[p_of, k_of]
 
 
 def ray_inside(va: np.ndarray, vb: np.ndarray, vc: np.ndarray, orientation: np.ndarray,
