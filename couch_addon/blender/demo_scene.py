@@ -72,9 +72,10 @@ def _op(name: str, **kwargs: Any) -> None:
 
 
 def build_demo_scene(seed: int = 0, chair_id: str = DEMO_CHAIR,
-                     pose: tuple[float, float, float, float] = DEMO_POSE) -> dict:
-    """A fresh scene with the demo chair, the add-on's body, a start and sampled contacts, made by
-    the operators. Returns the objects and what each step took (seconds)."""
+                     pose: tuple[float, float, float, float] = DEMO_POSE, contacts: bool = True) -> dict:
+    """A fresh scene with the demo chair, the add-on's body, a start and sampled contacts (unless
+    `contacts` is False: then nothing has loaded the networks or built the chair's field yet), made
+    by the operators. Returns the objects and what each step took (seconds)."""
     bpy.ops.wm.read_homefile(use_empty=True, use_factory_startup=True)
     ensure_registered()
     scene = bpy.context.scene
@@ -92,10 +93,11 @@ def build_demo_scene(seed: int = 0, chair_id: str = DEMO_CHAIR,
     s.contact_sample = 0
     step("estimate_chair", "estimate_chair")
     step("add_start", "add_start")
-    step("sample_contacts", "sample_contacts")
+    if contacts:
+        step("sample_contacts", "sample_contacts")
     step("create_body", "create_body")
-    contacts = [o for o, use in ((s.left_contact, s.use_left), (s.right_contact, s.use_right)) if use and o]
-    return {"scene": scene, "chair": s.chair, "armature": s.armature, "start": s.start, "contacts": contacts,
+    used = [o for o, use in ((s.left_contact, s.use_left), (s.right_contact, s.use_right)) if use and o]
+    return {"scene": scene, "chair": s.chair, "armature": s.armature, "start": s.start, "contacts": used,
             "chair_id": chair_id, "seed": int(seed), "timings": timings}
 
 

@@ -5,7 +5,9 @@ Preferences > Add-ons > COUCH > Weights file), else the shipped `couch_addon/wei
 `get_models(path)` loads a model file (`nets.load_models`) and keeps it while the file is unchanged
 (same size and modification time), so Bake, Sample contacts and Heatmap pay the load once.
 `get_field(vertices, faces)` keeps the last few chair `MeshField`s by the bytes of the canonical
-mesh (building one costs 0.2-0.8 s for a simple chair, seconds for a dense one).
+mesh (building one costs 0.2-0.8 s for a simple chair, seconds for a dense one), and
+`get_estimate(vertices, faces)` the chair estimates by the bytes of the world mesh (every
+operator reads the chair; estimating it costs about 0.1 s, more for a dense mesh).
 
 bpy-free apart from reading the preferences, so it also works when the add-on was registered by
 calling `register()` directly (no preferences entry then: the shipped file is used).
@@ -20,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core.chair import ChairEstimate, estimate_chair
 from ..core.mesh_field import MeshField
 from ..core.nets import Models, load_models
 
@@ -29,6 +32,7 @@ _FIELDS_KEPT = 4
 
 _models: dict[Path, tuple[tuple[int, int], Models]] = {}
 _fields: OrderedDict[str, MeshField] = OrderedDict()
+_estimates: OrderedDict[str, ChairEstimate] = OrderedDict()
 
 
 def preferences(context: Any) -> Any | None:
@@ -69,9 +73,7 @@ def get_models(path: str | Path | None = None) -> Models:
 
 def get_field(vertices: np.ndarray, faces: np.ndarray) -> MeshField:
     """A MeshField of the mesh (in the frame the vertices are given in), reused for the same mesh."""
-    v = np.ascontiguousarray(vertices, dtype=np.float64)
-    f = np.ascontiguousarray(faces, dtype=np.int64)
-    key = hashlib.sha1(v.tobytes() + b"|" + f.tobytes()).hexdigest()
+    v, f, key = _mesh_key(vertices, faces)
     hit = _fields.get(key)
     if hit is not None:
         _fields.move_to_end(key)
@@ -83,7 +85,29 @@ def get_field(vertices: np.ndarray, faces: np.ndarray) -> MeshField:
     return field
 
 
+def _mesh_key(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    return v, f, hashlib.sha1(v.tobytes() + b"|" + f.tobytes()).hexdigest()
+
+
+def get_estimate(vertices: np.ndarray, faces: np.ndarray) -> ChairEstimate:
+    """`chair.estimate_chair` of the mesh, reused for the same mesh (the estimate is frozen and
+    depends on nothing else). Raises `chair.ChairError` as estimate_chair does (not cached)."""
+    v, f, key = _mesh_key(vertices, faces)
+    hit = _estimates.get(key)
+    if hit is not None:
+        _estimates.move_to_end(key)
+        return hit
+    est = estimate_chair(v, f)
+    _estimates[key] = est
+    while len(_estimates) > _FIELDS_KEPT:
+        _estimates.popitem(last=False)
+    return est
+
+
 def clear() -> None:
-    """Forget every cached model and field (unregister calls this)."""
+    """Forget every cached model, field and chair estimate (unregister calls this)."""
     _models.clear()
     _fields.clear()
+    _estimates.clear()

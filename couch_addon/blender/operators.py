@@ -27,7 +27,7 @@ import numpy as np
 from bpy.props import BoolProperty
 from mathutils import Matrix, Vector
 
-from ..core.chair import ChairError, ChairEstimate, estimate_chair, override, sit_target
+from ..core.chair import ChairError, ChairEstimate, override, sit_target
 from ..core.mesh_field import MeshField
 from ..core.nets import ModelFileError, Models
 from ..core.rollout import make_scene, sample_contacts, synthesize
@@ -122,7 +122,7 @@ def read_chair(context: bpy.types.Context, use_markers: bool = True) -> tuple[bp
     chair = _chair(s)
     verts, tris = chair_world_mesh(chair, context.evaluated_depsgraph_get())
     try:
-        est = estimate_chair(verts, tris)
+        est = models_cache.get_estimate(verts, tris)
     except ChairError as e:
         raise UserError(f"Chair '{chair.name}': {e}") from e
     if use_markers:

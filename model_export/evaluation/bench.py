@@ -19,8 +19,12 @@ Prints ``name: value`` lines:
   module (Sample contacts, then Bake: chair estimate, rollout, keying the action), through the
   operators `bpy.ops.couch.sample_contacts` and `bpy.ops.couch.bake` when the add-on registers,
   else the same steps called directly (`sample_contacts`, `synthesize`, `bake.bake_action`); warm
-  (the model file and the chair's field cached by a first bake), best of `--repeats`, and
-  ``bake_16s_cold_seconds`` for the first one. ``bake_path`` says which path ran.
+  (the model file and the chair's field cached by a first bake), best of `--repeats`. Beside it
+  ``bake_16s_cold_seconds``: the same Sample contacts and Bake as the first thing a fresh bpy
+  process does after setting the scene up (the add-on registered, the demo chair estimated, a
+  start and a body added: nothing has loaded the model file or built the chair's field yet), so
+  model load, field build and first-call costs are in it (run by ``--cold-child`` in a child
+  process; on the direct path, the first of the direct bakes). ``bake_path`` says which path ran.
 
 One thread: OMP/OpenBLAS/MKL are limited to one thread through their environment variables,
 set here before numpy is imported (so run this as its own process, as above).
@@ -35,6 +39,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "VECL
     os.environ[_var] = "1"  # before numpy is imported: BLAS reads these once
 
 import argparse  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -111,7 +117,7 @@ def _operators_ready() -> bool:
 
 
 def bench_blender(chair_id: str, seconds: float, repeats: int, model: Path) -> dict[str, float | str]:
-    """bake_16s_seconds (warm, best of `repeats`) and bake_16s_cold_seconds in the bpy module."""
+    """bake_16s_seconds (warm, best of `repeats`) in the bpy module."""
     os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="couch_bench_blender_"))
     import bpy
 
@@ -156,8 +162,41 @@ def bench_blender(chair_id: str, seconds: float, repeats: int, model: Path) -> d
         run()
         times.append(time.perf_counter() - t0)
     scale = 16.0 / seconds
-    return {"bake_16s_seconds": min(times[1:]) * scale, "bake_16s_cold_seconds": times[0] * scale,
-            "bake_path": path}
+    out: dict[str, float | str] = {"bake_16s_seconds": min(times[1:]) * scale, "bake_path": path}
+    # Cold: a fresh process through the operators; on the direct path, this process's first bake.
+    out["bake_16s_cold_seconds"] = bench_blender_cold(chair_id, seconds) if path == "operators" else times[0] * scale
+    return out
+
+
+COLD_PREFIX = "cold_bake_seconds: "
+
+
+def cold_child(chair_id: str, seconds: float) -> None:
+    """In a fresh process: set the demo scene up without touching the networks or the field, then
+    print the wall time of Sample contacts + Bake (what a user's first bake of a session costs)."""
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="couch_bench_cold_"))
+    import bpy
+
+    from couch_addon.blender.demo_scene import build_demo_scene
+
+    build_demo_scene(chair_id=chair_id, contacts=False)
+    s = bpy.context.scene.couch
+    s.seconds, s.contact_sample = seconds, 0
+    t0 = time.perf_counter()
+    if bpy.ops.couch.sample_contacts() != {"FINISHED"} or bpy.ops.couch.bake() != {"FINISHED"}:
+        raise RuntimeError("bpy.ops.couch.sample_contacts / bake did not finish (see the report above)")
+    print(f"{COLD_PREFIX}{time.perf_counter() - t0:.6f}", flush=True)
+
+
+def bench_blender_cold(chair_id: str, seconds: float) -> float:
+    """bake_16s_cold_seconds: `cold_child` in a fresh interpreter (one thread, as this one)."""
+    cmd = [sys.executable, "-m", "model_export.evaluation.bench", "--cold-child", "--chair", chair_id,
+           "--seconds", str(seconds)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT, env=dict(os.environ))
+    lines = [ln for ln in done.stdout.splitlines() if ln.startswith(COLD_PREFIX)]
+    if done.returncode != 0 or not lines:
+        raise RuntimeError(f"the cold bake child failed ({done.returncode}): {done.stderr[-2000:]}")
+    return float(lines[-1][len(COLD_PREFIX):]) * 16.0 / seconds
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -168,9 +207,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=2000, help="network steps per nets_fps loop")
     ap.add_argument("--blender", action="store_true", help="also time the bake inside the bpy module")
+    ap.add_argument("--cold-child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if not args.chair.startswith("heldout_"):
         ap.error("--chair must be a held-out chair (heldout_000 .. heldout_009)")
+    if args.cold_child:
+        cold_child(args.chair, args.seconds)
+        return
     models = load_models(args.model)
     result: dict[str, float | str] = {}
     result.update(bench_rollout(models, chair_by_id(args.chair), args.seconds, args.repeats))
