@@ -62,6 +62,7 @@ _J, _PHI, _LABELS = _OUT.slice("J"), _OUT.slice("Phi"), _OUT.slice("contacts")
 _PELVIS_XY = slice(_J.start, _J.start + 2)   # rollout.pelvis_on_root
 _IN = F.POSENET_INPUT
 _XJ, _XT, _XG, _XPHI, _XC, _XI, _XE = (_IN.slice(b) for b in ("J", "T", "G", "Phi", "C", "I", "E"))
+assert _XI.stop == _XE.start and _XE.stop == _IN.size     # the sensors are X's tail (`_static_inputs`)
 _CHUNK = 32     # frames of track-only inputs computed at once (bounds their memory: 110 kB a frame a scene)
 
 
@@ -130,6 +131,8 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     tr = _Tracks.of(tracks, PIVOT_FRAME + 1)
     baseline = is_baseline(models)
     use_control = not baseline and models.controlnet is not None
+    if (models.posenet.i_slice, models.posenet.e_slice) != (_XI, _XE):
+        raise ValueError(f"{models.path}: PoseNet's sensor ranges differ from the feature layout's I and E")
     total = int(frame_l.max())
     contacts = np.stack([s.contacts for s in scenes])            # (N, 2, 3), NaN rows: no contact
     contacts0 = np.nan_to_num(contacts)
@@ -175,7 +178,8 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             # The parts of X that follow from the track alone (root on the track: T, G, I, E), for
             # the next _CHUNK frames of every running scene in a few vectorised calls.
             chunk_start = i
-            x_static = _static_inputs(tr, scenes, groups, rows_a, i, min(total, i + _CHUNK))
+            x_static, scene_code = _static_inputs(models, tr, scenes, groups, rows_a, i, min(total, i + _CHUNK),
+                                                  x_lo, x_hi)
         k = i - chunk_start
         if k + 1 == x_static.shape[1]:
             chunk_start = i + 1
@@ -216,7 +220,8 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         history[rows, :-1] = history[rows, 1:]
         history[rows, -1] = new_phase
         # --- X_i (rollout.posenet_input): the track's parts precomputed, then J, Phi and C
-        x = x_static[:, k].copy()
+        x = np.zeros((a, _IN.size))                            # the sensors' entries: in scene_code
+        x[:, :_XI.start] = x_static[:, k]
         if baseline:
             rel = np.swapaxes(rot_i, -1, -2) @ np.swapaxes(hands - contacts0[rows], -1, -2)
             x[:, _XC] = F.baseline_control(np.swapaxes(rel, -1, -2), active)
@@ -230,9 +235,10 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         ph = phase[rows]                                          # F.phase_block, written in place
         ang = 2 * np.pi * ph
         x[:, _XPHI.start], x[:, _XPHI.start + 1], x[:, _XPHI.start + 2] = ph, np.sin(ang), np.cos(ang)
-        np.maximum(x, x_lo, out=x)                               # rollout.clip_to_data
-        np.minimum(x, x_hi, out=x)
-        y = models.posenet(x)
+        dyn = x[:, :_XI.start]                                    # rollout.clip_to_data
+        np.maximum(dyn, x_lo[:_XI.start], out=dyn)
+        np.minimum(dyn, x_hi[:_XI.start], out=dyn)
+        y = models.posenet(x, scene=scene_code[:, k])
         y[:, _PELVIS_XY] = 0.0                                   # rollout.pelvis_on_root
         # --- to frame i+1 (rollout.apply_output)
         n_root, rot = per_frame.root[rows, i + 1], per_frame.rot[rows, i + 1]
@@ -309,13 +315,16 @@ def _clip_bounds(models: Models) -> tuple[np.ndarray, np.ndarray]:
     return lo.astype(np.float64), hi.astype(np.float64)     # exact; X is float64 (no mixed-type loop)
 
 
-def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], rows: np.ndarray, i0: int,
-                   i1: int) -> np.ndarray:
-    """(A, i1 - i0, D) PoseNet inputs of frames i0..i1-1 with T, G, I and E filled in: they depend
-    only on the track (the root is on it), so they are computed for many frames at once."""
+def _static_inputs(models: Models, tr: _Tracks, scenes: list[Scene], groups: list[list[int]], rows: np.ndarray,
+                   i0: int, i1: int, x_lo: np.ndarray, x_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The parts of the PoseNet inputs of frames i0..i1-1 that depend only on the track (the root
+    is on it), computed for many frames at once: X's entries before the sensors, (A, i1 - i0, 518),
+    with T and G filled in, and PoseNet's encoding of the sensors I and E (clipped as
+    rollout.clip_to_data clips them; `nets.PoseNetRuntime.encode_scene`), (A, i1 - i0, 96)."""
     a, m = len(rows), i1 - i0
     frames = np.arange(i0, i1)
-    x = np.empty((a, m, _IN.size))
+    x = np.empty((a, m, _XI.start))
+    scene_code = np.empty((a, m, models.posenet.scene_size), np.float32)
     keys = np.maximum(frames[:, None] + F.TRAJ_OFFSETS[None], 0)                  # (m, 13)
     r = rows[:, None, None]
     k_root = np.concatenate([tr.xy[r, keys], np.zeros((a, m, len(F.TRAJ_OFFSETS), 1))], -1)   # (A, m, 13, 3)
@@ -338,12 +347,13 @@ def _static_inputs(tr: _Tracks, scenes: list[Scene], groups: list[list[int]], ro
             pose_rows = np.concatenate([p_root.reshape(a, m, 3)[ids].reshape(-1, 3),
                                         p_yaw.reshape(a, m)[ids].reshape(-1, 1)], 1)
             distinct, back = np.unique(pose_rows, axis=0, return_inverse=True)
-            cub, cyl = sensors.sense(sc.field, sc.bounds, sc.chair_pose, distinct[:, :3], distinct[:, 3])
-            back = back.reshape(-1)
-            cub, cyl = cub[back], cyl[back]
-            x[ids, :, _XI] = cub.reshape(len(ids), m, -1)
-            x[ids, :, _XE] = cyl.reshape(len(ids), m, -1)
-    return x
+            sensed = np.zeros((len(distinct), _IN.size))
+            sensed[:, _XI], sensed[:, _XE] = sensors.sense(sc.field, sc.bounds, sc.chair_pose, distinct[:, :3],
+                                                           distinct[:, 3])
+            np.clip(sensed, x_lo, x_hi, out=sensed)
+            code = models.posenet.encode_scene(sensed)
+            scene_code[ids] = code[back.reshape(-1)].reshape(len(ids), m, -1)
+    return x, scene_code
 
 
 def _anchor(c: np.ndarray, hands: np.ndarray, contacts: np.ndarray, rot: np.ndarray, active: np.ndarray,

@@ -132,13 +132,41 @@ class PoseNetRuntime:
         logits /= logits.sum(axis=1, keepdims=True)
         return logits
 
-    def __call__(self, x_raw: Any) -> np.ndarray:
+    def encode_scene(self, x_raw: Any) -> np.ndarray:
+        """The I and E encoders' outputs (B, i_out + e_out) for raw inputs (B, D_in) (only their I
+        and E entries are read), row by row as a batch-1 call computes them, so
+        `__call__(x, scene=encode_scene(x))` is bit for bit `__call__(x)`. The rollout encodes the
+        sensors of many frames at once (their I and E follow from the track), and a seated root's
+        once."""
+        x = np.asarray(x_raw, dtype=_F32).reshape(-1, self.input_size)
+        n = self.norm
+        out = []
+        for s in range(0, len(x), ROWS_BY_GEMV):                # row-exact: one gemv per row
+            xs = x[s:s + ROWS_BY_GEMV]
+            xi = (xs[:, self.i_slice] - n.x_mean[self.i_slice]) * n.x_inv_std[self.i_slice]
+            xe = (xs[:, self.e_slice] - n.x_mean[self.e_slice]) * n.x_inv_std[self.e_slice]
+            out.append(np.concatenate([_mlp(xi, self.i_encoder, final_elu=True),
+                                       _mlp(xe, self.e_encoder, final_elu=True)], axis=1))
+        return np.concatenate(out) if out else np.zeros((0, self.scene_size), _F32)
+
+    @property
+    def scene_size(self) -> int:
+        return self.i_encoder[-1][0].shape[1] + self.e_encoder[-1][0].shape[1]
+
+    def __call__(self, x_raw: Any, scene: np.ndarray | None = None) -> np.ndarray:
+        """`scene`: `encode_scene` of the same rows (then their I and E entries are not read)."""
         x, single = _as_batch(x_raw, self.input_size, "PoseNet")
         n = self.norm
-        xn = (x - n.x_mean) * n.x_inv_std
+        if scene is None:
+            xn = (x - n.x_mean) * n.x_inv_std
+            scene = np.concatenate([_mlp(xn[:, self.i_slice], self.i_encoder, final_elu=True),
+                                    _mlp(xn[:, self.e_slice], self.e_encoder, final_elu=True)], axis=1)
+        else:
+            rest = self.rest
+            xn = np.zeros_like(x)
+            xn[:, rest] = (x[:, rest] - n.x_mean[rest]) * n.x_inv_std[rest]
         alpha = self.gate(xn)
-        h = np.concatenate([xn[:, self.rest], _mlp(xn[:, self.i_slice], self.i_encoder, final_elu=True),
-                            _mlp(xn[:, self.e_slice], self.e_encoder, final_elu=True)], axis=1)
+        h = np.concatenate([xn[:, self.rest], np.asarray(scene, _F32).reshape(len(x), -1)], axis=1)
         b = len(h)
         for k, (wt, bias, n_out) in enumerate(self.experts):
             y = _matmul(h, wt).reshape(b, self.num_experts, n_out)

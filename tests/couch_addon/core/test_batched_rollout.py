@@ -107,6 +107,12 @@ def test_networks_are_row_exact_and_conversions_unchanged(setup) -> None:
     x = (p.norm.x_mean + rng.normal(size=(9, p.input_size)) / p.norm.x_inv_std).astype(np.float32)
     batch = p(x)
     assert all(np.array_equal(batch[k], p(x[k])) for k in range(9))
+    # The sensors' encoding computed apart (the rollout encodes many frames at once, in chunks of
+    # ROWS_BY_GEMV rows) gives the same outputs.
+    many = np.concatenate([x] * 5)                                        # 45 rows: two chunks
+    code = p.encode_scene(many)
+    assert np.array_equal(p(many[:9], scene=code[:9]), batch)
+    assert all(np.array_equal(p(many[k], scene=code[k]), batch[k % 9]) for k in (0, 40, 44))
     xc = rng.normal(size=(5, c.input_size)).astype(np.float32)
     yc, _ = c.step(xc, c.init_state(5))
     assert all(np.array_equal(yc[k], c.step(xc[k], c.init_state(1))[0]) for k in range(5))
