@@ -44,9 +44,9 @@ class MeshField:
     `contains`, `occupancy`) interpolate trilinearly (measured error <= spacing / 2 in the grid);
     beyond the grid they return the value at the clamped point plus the distance to it, an upper
     bound that is always >= pad (so any occupancy with step <= pad is exactly 0 there). Build time
-    (one core): 0.2-0.8 s for the procedural chairs (<= 120 triangles); dense meshes cost more
-    (~3 s at 2k triangles, ~10 s at 8k, 41 s at 37k): user meshes go through `MeshField.for_mesh`,
-    which vertex-clusters them under FIELD_MAX_TRIANGLES first.
+    (one core, busy machine): 0.3-0.8 s for the procedural chairs (<= 144 triangles), about 1.5 s
+    at 2.4k triangles; user meshes go through `MeshField.for_mesh`, which vertex-clusters them
+    under FIELD_MAX_TRIANGLES first (a 123k-triangle chair: 1.6 s in all).
     `*_exact` methods skip the grid (brute force over all triangles).
     """
 
@@ -89,8 +89,8 @@ class MeshField:
     def for_mesh(cls, vertices: np.ndarray, faces: np.ndarray, max_triangles: int = FIELD_MAX_TRIANGLES,
                  ) -> MeshField:
         """A MeshField of any user mesh: meshes denser than `max_triangles` are vertex-clustered
-        first (cells from 1 cm, doubling up to 8 cm), because the exact grid build costs about
-        1 ms per triangle (40 s for a 37k-triangle chair, 2-4 s once clustered)."""
+        first (cells from 1 cm, doubling up to 8 cm), because the exact grid build grows with the
+        triangles (a 123k-triangle chair clusters to 2.4k and builds in about 1.5 s)."""
         v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
         f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
         cell = 0.01

@@ -197,10 +197,16 @@ def solid_angles(p: np.ndarray, va: np.ndarray, vb: np.ndarray, vc: np.ndarray) 
 
 # ---------------------------------------------------------------- the grid passes
 
-_OCTANTS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+def _octants(depth: int) -> np.ndarray:
+    """(8^depth, 3) offsets of a block's children `depth` levels down, in its child units."""
+    r = range(2 ** depth)
+    return np.array([[i, j, k] for i in r for j in r for k in r])
+
+
 _TOP_BLOCKS = 64        # about this many top-level blocks; each tests every triangle
 _SLACK = 1e-9           # m: the culling bounds' allowance for rounding (distances are ~0.01-1 m)
 _GRADIENT_MIN = 1e-6    # m: closer than this to a triangle, its distance's gradient is not trusted
+_DEPTH2_MAX = 4_000_000  # (pair, node) bounds held at once when 4^3-node blocks go straight to nodes
 
 
 def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
@@ -231,8 +237,13 @@ def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> 
         pb = np.repeat(np.arange(len(coords)), nf)
         pt = np.tile(np.arange(nf), len(coords))
         lower = np.full(len(pb), -np.inf)
-        for level in range(top, 0, -1):
-            coords, pb, pt, lower = _cull_to_children(tri, lo, n, h, level, coords, pb, pt)
+        level = top
+        while level > 0:
+            # Blocks of 4^3 nodes go straight to their nodes: measuring every candidate at the
+            # 2^3 blocks in between costs more than the looser bounds it saves at the nodes.
+            depth = 2 if level == 2 and len(pb) * 64 <= _DEPTH2_MAX else 1
+            coords, pb, pt, lower = _cull_to_children(tri, lo, n, h, level, coords, pb, pt, depth)
+            level -= depth
         out[coords[:, 0], coords[:, 1], coords[:, 2]] = _node_distances(lo + h * coords.astype(np.float64), tri,
                                                                         pb, pt, lower)
     return out
@@ -258,11 +269,14 @@ def _node_distances(nodes: np.ndarray, tri: np.ndarray, pb: np.ndarray, pt: np.n
 
 
 def _cull_to_children(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, level: int, coords: np.ndarray,
-                      pb: np.ndarray, pt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                      pb: np.ndarray, pt: np.ndarray, depth: int = 1,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One step of `grid_distances`: blocks of 2^level nodes (`coords`, with their candidate pairs
-    (block pb, triangle pt), sorted by block) -> their children, each child's candidates, and a
-    lower bound of each candidate's distance from any node of its child."""
-    size, half = 2 ** level, 2 ** (level - 1)
+    (block pb, triangle pt), sorted by block) -> their children `depth` levels down (8^depth each),
+    each child's candidates, and a lower bound of each candidate's distance from any node of its
+    child."""
+    size, half = 2 ** level, 2 ** (level - depth)
+    octants = _octants(depth)
     centres = lo + h * (coords * size + (size - 1) / 2.0)
     d, q = pair_offsets(centres, tri, pb, pt)
     starts = np.flatnonzero(np.r_[True, pb[1:] != pb[:-1]])
@@ -271,8 +285,8 @@ def _cull_to_children(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, 
     first = hit[np.r_[True, pb[hit[1:]] != pb[hit[:-1]]]]                 # each block's nearest pair
     x = centres - q[first]                                                # a point on the mesh per block
     e = h * (half - 1) / 2.0                                              # a child's nodes: its centre +- e
-    off = (_OCTANTS * 2.0 - 1.0) * (h * half / 2.0)                       # child centre - parent centre
-    child = coords[:, None, :] * 2 + _OCTANTS[None]                       # (B, 8, 3)
+    off = h * (octants * half + (half - 1) / 2.0 - (size - 1) / 2.0)        # child centre - parent centre
+    child = coords[:, None, :] * 2 ** depth + octants[None]               # (B, 8^depth, 3)
     # Upper bound: the farthest node of the child from x (a corner of its cube of nodes).
     gap = np.abs(centres[:, None] + off[None] - x[:, None]) + e
     upper = np.sqrt(np.einsum("bki,bki->bk", gap, gap)) + _SLACK
@@ -283,12 +297,12 @@ def _cull_to_children(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float, 
     flat = d > _GRADIENT_MIN
     g = np.zeros_like(q)
     np.divide(q, d[:, None], out=g, where=flat[:, None])
-    base = np.where(flat, d - e * np.abs(g).sum(1), -(np.linalg.norm(off[0]) + e * math.sqrt(3.0)))
-    lower = g @ off.T + base[:, None]                                     # (P, 8)
+    base = np.where(flat, d - e * np.abs(g).sum(1), -(np.linalg.norm(off, axis=1).max() + e * math.sqrt(3.0)))
+    lower = g @ off.T + base[:, None]                                     # (P, 8^depth)
     keep = lower <= upper[pb]
     k_of, p_of = np.nonzero(keep.T)                                       # child-major: grouped by child
     cid = k_of * len(coords) + pb[p_of]
-    used = np.zeros(8 * len(coords), bool)
+    used = np.zeros(len(octants) * len(coords), bool)
     used[cid] = True
     kk, bb = np.divmod(np.flatnonzero(used), len(coords))
     return child[bb, kk], (np.cumsum(used) - 1)[cid], pt[p_of], lower[p_of, k_of]
