@@ -12,7 +12,9 @@ Prints ``name: value`` lines:
 - ``variants8_seconds``: 8 variants (ContactNet samples 0-7, starts 0.25 m apart) of a 16 s clip in
   one batched rollout (`batched_rollout.synthesize_variants`, contact lock off), best of
   `--repeats`, beside ``single16_seconds``, one such clip alone, from the same run; their ratio is
-  ``variants8_ratio`` (sequential takes would be 8). ``rollout_to_nets`` is rollout_fps / nets_fps.
+  ``variants8_ratio`` (sequential takes would be 8). ``rollout_to_nets`` is rollout_fps / nets_fps
+  (the rollout runs PoseNet's sensor encoders once per distinct root and yaw, outside the per-frame
+  call that nets_fps times, so this can approach or pass 1 without the rollout cheating on math).
 - ``nets_fps``: one PoseNet call plus one ControlNet step, batch 1 (`model_export.evaluation.bench_nets`),
   with ``posenet_fps`` and ``controlnet_fps``.
 - with ``--blender``: ``bake_16s_seconds``, the wall time from contacts to keys inside the bpy
