@@ -152,3 +152,24 @@ def _subdivide(v: np.ndarray, f: np.ndarray, times: int) -> tuple[np.ndarray, np
         ab, bc, ca = mids.T
         f = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
     return v, f
+
+
+def test_grid_distances_are_the_brute_force_minimum_bit_for_bit() -> None:
+    """The culled grid build keeps every node's nearest triangle: its distances are the plain
+    minimum over all triangles, the same floats (a box chair, whose nodes sit on face planes and
+    tie between triangles, and a subdivided one, whose far nodes see many near-equidistant ones)."""
+    from couch_addon.core.mesh_field_build import grid_distances, pair_distances
+
+    chair = chair_by_id("train_012")
+    v, f, _ = chair.mesh()
+    for verts, faces, h in ((v, f, 0.02), (*_subdivide(v, f, 2), 0.045)):
+        field = MeshField(verts, faces, build_grid=False)
+        lo = field.bounds[0] - 0.1
+        n = np.ceil((field.bounds[1] + 0.1 - lo) / h).astype(np.int64) + 1
+        fast = grid_distances(field._tri, lo, n, h)
+        nodes = lo + h * np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
+        nt = len(field._tri)
+        plain = np.concatenate([
+            pair_distances(p, field._tri, np.repeat(np.arange(len(p)), nt), np.tile(np.arange(nt), len(p)))
+            .reshape(len(p), nt).min(1) for p in np.array_split(nodes, max(1, len(nodes) * nt // 2_000_000))])
+        assert np.array_equal(fast.reshape(-1), plain)
