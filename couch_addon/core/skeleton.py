@@ -169,36 +169,58 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.
 
 
 def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray,
-                              ) -> tuple[np.ndarray, np.ndarray]:
-    """`forward_kinematics` with one numpy call per depth of the tree (9) instead of one per joint
+                              out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """`forward_kinematics` with one numpy call per depth of the tree (8) instead of one per joint
     (23): the same products, for the rollout's per-frame FK where the call overhead dominates.
-    local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3)."""
+    Each depth's joints are a contiguous range in SMPL's order, so the products write straight into
+    views (no gathers); the bone vectors of all joints are one call once the rotations are known.
+    local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3); `out`: (B, J, 3, 3) and (B, J, 3)
+    arrays to write the result into (e.g. views of a recording)."""
     b, n = local_rot.shape[:2]
-    glob_r = np.empty_like(local_rot)
-    glob_p = np.empty((b, n, 3), dtype=local_rot.dtype)
+    if out is None:
+        glob_r, glob_p = np.empty_like(local_rot), np.empty((b, n, 3), dtype=local_rot.dtype)
+    else:
+        glob_r, glob_p = out
     glob_r[:, 0] = local_rot[:, 0]
+    levels = _LEVELS[n]
+    for joints, parents in levels:
+        np.matmul(glob_r[:, parents], local_rot[:, joints], out=glob_r[:, joints])
+    bones = np.matmul(glob_r[:, PARENTS[1:n]], offsets[:, 1:, :, None])[..., 0]      # (B, J - 1, 3)
     glob_p[:, 0] = root_pos
-    for joints, parents in _LEVELS[n]:
-        pr = glob_r[:, parents]
-        glob_r[:, joints] = pr @ local_rot[:, joints]
-        glob_p[:, joints] = glob_p[:, parents] + (pr @ offsets[:, joints, :, None])[..., 0]
+    for joints, parents in levels:
+        np.add(glob_p[:, parents], bones[:, joints.start - 1:joints.stop - 1], out=glob_p[:, joints])
     return glob_r, glob_p
 
 
-def _levels(n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _levels(n: int) -> list[tuple[slice, slice | np.ndarray]]:
+    """Per depth of the tree: its joints (a slice: SMPL numbers joints depth by depth) and their
+    parents (a slice where they are consecutive or all one joint, else indices)."""
     depth = [0] * n
     for j in range(1, n):
         depth[j] = depth[PARENTS[j]] + 1
-    return [(np.array(js), np.array([PARENTS[j] for j in js]))
-            for d in range(1, max(depth) + 1) if (js := [j for j in range(n) if depth[j] == d])]
+    out: list[tuple[slice, slice | np.ndarray]] = []
+    for d in range(1, max(depth) + 1):
+        js = [j for j in range(n) if depth[j] == d]
+        if js != list(range(js[0], js[-1] + 1)):
+            raise ValueError("joints are not numbered depth by depth")
+        ps = [int(PARENTS[j]) for j in js]
+        if len(set(ps)) == 1:
+            par: slice | np.ndarray = slice(ps[0], ps[0] + 1)            # broadcast over the level
+        elif ps == list(range(ps[0], ps[0] + len(ps))):
+            par = slice(ps[0], ps[0] + len(ps))
+        else:
+            par = np.array(ps)
+        out.append((slice(js[0], js[-1] + 1), par))
+    return out
 
 
-def global_to_local(glob_rot: np.ndarray) -> np.ndarray:
-    """Inverse of the rotation part of FK: local = parent_global^T @ global (all joints in one call)."""
-    local = np.empty_like(glob_rot)
+def global_to_local(glob_rot: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of the rotation part of FK: local = parent_global^T @ global (all joints in one call);
+    written into `out` when given."""
+    local = np.empty_like(glob_rot) if out is None else out
     n = glob_rot.shape[-3]
     local[..., 0, :, :] = glob_rot[..., 0, :, :]
-    local[..., 1:, :, :] = np.swapaxes(glob_rot[..., PARENTS[1:n], :, :], -1, -2) @ glob_rot[..., 1:, :, :]
+    np.matmul(np.swapaxes(glob_rot[..., PARENTS[1:n], :, :], -1, -2), glob_rot[..., 1:, :, :], out=local[..., 1:, :, :])
     return local
 
 
@@ -279,33 +301,41 @@ def matrix_to_6d(m: np.ndarray) -> np.ndarray:
     return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
 
 
+def _norm3(v: np.ndarray) -> np.ndarray:
+    """|v| over the last axis, keepdims: np.linalg.norm's own arithmetic without its Python layers."""
+    return np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=True))
+
+
 def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any 6 numbers give a valid rotation (a zero first
     column falls back to +X, a second column parallel to the first to the axis least aligned).
-    The fallbacks are only computed where needed and the cross product is written out: the same
-    numbers as the plain formulas, a third of the numpy calls (the rollout calls this every frame)."""
+    The fallbacks are only computed where needed, the columns are written in place and the cross
+    product is written out: the same numbers as the plain formulas, a fraction of the numpy calls
+    (the rollout calls this every frame, where the calls' overhead is its cost)."""
     d6 = np.asarray(d6, dtype=np.float64)
     a_raw = d6[..., 0:3]
-    na = np.linalg.norm(a_raw, axis=-1, keepdims=True)
-    if (na < 1e-9).any():
+    na = _norm3(a_raw)
+    if na.min() < 1e-9:
         a_raw = np.where(na < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
-        na = np.linalg.norm(a_raw, axis=-1, keepdims=True)
-    a = a_raw / np.maximum(na, 1e-12)
-    b_raw = d6[..., 3:6] - np.sum(a * d6[..., 3:6], -1, keepdims=True) * a
-    nb = np.linalg.norm(b_raw, axis=-1, keepdims=True)
-    if (nb < 1e-9).any():
+        na = _norm3(a_raw)
+    out = np.empty(d6.shape[:-1] + (3, 3))
+    a = out[..., 0]
+    np.divide(a_raw, np.maximum(na, 1e-12), out=a)
+    b_in = d6[..., 3:6]
+    b_raw = b_in - np.add.reduce(a * b_in, axis=-1, keepdims=True) * a
+    nb = _norm3(b_raw)
+    if nb.min() < 1e-9:
         fallback = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
         fallback = fallback - np.sum(a * fallback, -1, keepdims=True) * a
         b_raw = np.where(nb < 1e-9, fallback, b_raw)
-        nb = np.linalg.norm(b_raw, axis=-1, keepdims=True)
-    b = b_raw / np.maximum(nb, 1e-12)
-    out = np.empty(a.shape + (3,))
-    out[..., 0], out[..., 1] = a, b
+        nb = _norm3(b_raw)
+    b = out[..., 1]
+    np.divide(b_raw, np.maximum(nb, 1e-12), out=b)
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    out[..., 0, 2] = a1 * b2 - a2 * b1               # a x b, as np.cross computes it
-    out[..., 1, 2] = a2 * b0 - a0 * b2
-    out[..., 2, 2] = a0 * b1 - a1 * b0
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0, 2])           # a x b, as np.cross computes it
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1, 2])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2, 2])
     return out
 
 
