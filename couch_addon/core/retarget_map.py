@@ -10,16 +10,29 @@ Limbs are found by name. A name is split into a side and a base: the side from `
 a namespace (`mixamorig:`) and Rigify's `DEF-` are dropped (other Rigify prefixes, `ORG-`/`MCH-`/
 `VIS-`, are helper bones and skipped). The base, lower case without separators, is looked up in a
 synonym table (`upleg`/`thigh`/`upperleg`/`hip` -> hip, `leg`/`calf`/`shin`/`lowerleg` -> knee, ...).
-Three words mean different joints in different conventions and are settled by what else the rig
-has: `foot` is the ankle unless the side has an `ankle` bone (then it is SMPL's toe joint), `hand`
-is the wrist unless there is a `wrist` bone (then it is the palm), `shoulder` is the collar when the
-side has an upper-arm bone (`arm`, `upperarm`) and no `collar`/`clavicle`.
+Auto-Rig Pro's centre suffix `.x` (`spine_01.x`, `neck.x`) is dropped, and its controls (`c_` prefix)
+are skipped like Rigify's helpers. Three words mean different joints in different conventions and are
+settled by what else the rig has: `foot` is the ankle unless the side has an `ankle` bone (then it is
+SMPL's toe joint), `hand` is the wrist unless there is a `wrist` bone (then it is the palm),
+`shoulder` is the collar when the side has an upper-arm bone (`arm`, `upperarm`) and no `collar`/`clavicle`.
 
 The trunk is found by the hierarchy, because spines are numbered every which way (Mixamo `Spine,
 Spine1, Spine2`, Unreal `spine_01 .. spine_03` or `.. spine_05`, Rigify `spine.001 ..`): the pelvis
 is the bone named hips/pelvis or else the nearest common ancestor of the two thighs, Spine3 the
 common ancestor of the two collars (or upper arms), the neck the bone named neck or else the head's
-parent, and Spine1 / Spine2 the first and middle bones of the chain between pelvis and Spine3.
+parent, and Spine1 / Spine2 the first and middle bones of the chain between pelvis and Spine3. A
+spine numbered on past the chest (a Rigify metarig's `spine.004 .. spine.006`) is the neck and the
+head: the first and last bone of the chest's chain of children of the same name.
+
+Rigs whose deform bones are driven by controls. A generated Rigify rig is mapped on its `ORG-` bones
+(the metarig's bones, a clean chain; the `DEF-` bones follow them and have the same heads), their
+hierarchy read as the metarig's (a numbered bone's parent is its predecessor). An animator keys its
+FK controls, not these bones: `BoneMap.controls` names the control that carries each joint (the pelvis
+`spine_fk`, the trunk `torso` at the Spine2 pivot, `spine_fk.001`, `spine_fk.003`, `neck`, `head`,
+`shoulder.L`, `upper_arm_fk.L` ...) and `BoneMap.switches` the IK/FK properties to set to FK
+(`IK_FK` = 1 on `upper_arm_parent.L` / `thigh_parent.L`). Auto-Rig Pro likewise: its FK controls
+(`c_arm_fk.l`, `c_thigh_fk.l`, `c_root_master.x` ...) and `ik_fk_switch` = 1 on `c_hand_ik.l` /
+`c_foot_ik.l`, where the rig has them.
 """
 
 from __future__ import annotations
@@ -35,7 +48,7 @@ _SYNONYMS: dict[str, tuple[str, ...]] = {
     "Hip": ("upleg", "thigh", "upperleg", "hip", "legupper", "femur"),
     "Knee": ("leg", "calf", "shin", "lowerleg", "knee", "leglower", "tibia"),
     "Ankle": ("ankle",),            # + "foot" when the side has no ankle bone
-    "Foot": ("toebase", "toe", "toes", "ball", "toe01"),   # + "foot" when it does
+    "Foot": ("toebase", "toe", "toes", "ball", "toe01", "toes01"),   # + "foot" when it does
     "Collar": ("collar", "clavicle", "clav"),               # + "shoulder" when there is an upper arm
     "Shoulder": ("arm", "upperarm", "uparm", "armupper", "humerus"),   # + "shoulder" (SMPL-like names)
     "Elbow": ("forearm", "lowerarm", "elbow", "armlower"),
@@ -45,7 +58,23 @@ _PALM = ("handmiddle1", "middle01", "middle1", "fmiddle01", "middlefinger1", "mi
 _PELVIS = ("hips", "pelvis", "hip", "root_hips")
 _NECK = ("neck", "neck01", "neck1")
 _HEAD = ("head",)
-_SKIP_PREFIXES = ("ORG-", "MCH-", "VIS-", "WGT-", "CTRL-", "IK-", "ik_", "IK_")
+_SKIP_PREFIXES = ("ORG-", "MCH-", "VIS-", "WGT-", "CTRL-", "IK-", "ik_", "IK_", "c_")
+
+# The FK control that carries each joint, by rig kind ({s}: the side as the rig writes it).
+_RIGIFY_CONTROLS = {
+    "Pelvis": "spine_fk", "Spine1": "spine_fk.001", "Spine2": "torso", "Spine3": "spine_fk.003", "Neck": "neck",
+    "Head": "head", **{f"{s}_{j}": f"{c}.{s}" for s in "LR" for j, c in (
+        ("Collar", "shoulder"), ("Shoulder", "upper_arm_fk"), ("Elbow", "forearm_fk"), ("Wrist", "hand_fk"),
+        ("Hip", "thigh_fk"), ("Knee", "shin_fk"), ("Ankle", "foot_fk"), ("Foot", "toe_fk"))},
+}
+_RIGIFY_SWITCHES = tuple((f"{b}.{s}", "IK_FK", 1.0) for s in "LR" for b in ("upper_arm_parent", "thigh_parent"))
+_ARP_CONTROLS = {
+    "Pelvis": "c_root_master.x", "Spine1": "c_spine_01.x", "Spine2": "c_spine_02.x", "Spine3": "c_spine_03.x",
+    "Neck": "c_neck.x", "Head": "c_head.x", **{f"{s.upper()}_{j}": f"{c}.{s}" for s in "lr" for j, c in (
+        ("Collar", "c_shoulder"), ("Shoulder", "c_arm_fk"), ("Elbow", "c_forearm_fk"), ("Wrist", "c_hand_fk"),
+        ("Hip", "c_thigh_fk"), ("Knee", "c_leg_fk"), ("Ankle", "c_foot_fk"), ("Foot", "c_toes_fk"))},
+}
+_ARP_SWITCHES = tuple((f"{b}.{s}", "ik_fk_switch", 1.0) for s in "lr" for b in ("c_hand_ik", "c_foot_ik"))
 
 # The user-facing name of each SMPL joint, for messages that never invent bone names.
 JOINT_ROLES = {
@@ -68,6 +97,8 @@ class BoneMap:
     palms: tuple[str | None, str | None] = (None, None)
     kind: str = "generic"
     notes: list[str] = field(default_factory=list)
+    controls: list[str | None] = field(default_factory=list)   # the FK control per joint (24) or empty
+    switches: list[tuple[str, str, float]] = field(default_factory=list)   # (bone, property, FK value)
 
     def missing(self, required: Sequence[int] = tuple(range(NUM_NET_JOINTS))) -> list[str]:
         """The SMPL joints in `required` with no bone, described by role ("left thigh (L_Hip)")."""
@@ -90,6 +121,8 @@ def strip_name(name: str) -> str | None:
         return None
     if n.startswith("DEF-"):
         n = n[4:]
+    if n.endswith(".x"):          # Auto-Rig Pro's centre bones
+        n = n[:-2]
     return n
 
 
@@ -107,8 +140,62 @@ def split_side(name: str) -> tuple[str | None, str]:
     return None, _squash(name)
 
 
+def is_rigify_rig(names: Sequence[str]) -> bool:
+    """A rig generated by Rigify: `ORG-` bones and its FK / torso controls."""
+    have = set(names)
+    return any(n.startswith("ORG-") for n in names) and ("torso" in have or "upper_arm_fk.L" in have)
+
+
+def _rigify_org_bones(bones: Sequence[tuple[str, str | None]]) -> list[tuple[str, str | None]]:
+    """A generated Rigify rig's `ORG-` bones, unprefixed, with the metarig's hierarchy: a numbered
+    bone's parent is its predecessor (`spine.002` -> `spine.001`, `spine.001` -> `spine`), any other
+    bone's its nearest `ORG-` ancestor (the spine's ORG bones hang off tweak controls)."""
+    parent = dict(bones)
+    org = {n[4:] for n, _ in bones if n.startswith("ORG-")}
+    out = []
+    for n, _ in bones:
+        if not n.startswith("ORG-"):
+            continue
+        base = n[4:]
+        m = re.match(r"^(.*)\.(\d{3})((?:\.[LR])?)$", base)
+        if m:
+            k = int(m.group(2))
+            prev = f"{m.group(1)}{m.group(3)}" if k == 1 else f"{m.group(1)}.{k - 1:03d}{m.group(3)}"
+            if prev in org:
+                out.append((base, prev))
+                continue
+        p = parent.get(n)
+        while p is not None and not p.startswith("ORG-"):
+            p = parent.get(p)
+        out.append((base, p[4:] if p else None))
+    return out
+
+
+def _controls(table: dict[str, str], have: set[str]) -> list[str | None]:
+    return [table.get(j) if table.get(j) in have else None for j in JOINT_NAMES]
+
+
 def map_bones(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
     """The automatic mapping of a humanoid rig's bones (see the module docstring)."""
+    names = [n for n, _ in bones]
+    have = set(names)
+    if is_rigify_rig(names):
+        m = _map_plain(_rigify_org_bones(bones))
+        prefix = lambda n: None if n is None else f"ORG-{n}"   # noqa: E731
+        return BoneMap([prefix(n) for n in m.joints], (prefix(m.palms[0]), prefix(m.palms[1])), "rigify",
+                       controls=_controls(_RIGIFY_CONTROLS, have),
+                       switches=[sw for sw in _RIGIFY_SWITCHES if sw[0] in have])
+    m = _map_plain(bones)
+    if any(n.endswith(".x") for n in names):
+        m.kind = "autorigpro"
+        if "c_root_master.x" in have or "c_arm_fk.l" in have:
+            m.controls = _controls(_ARP_CONTROLS, have)
+            m.switches = [sw for sw in _ARP_SWITCHES if sw[0] in have]
+    return m
+
+
+def _map_plain(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
+    """The mapping of a rig's own bones by names and hierarchy (see the module docstring)."""
     parent = dict(bones)
     order = [n for n, _ in bones]
     parsed: dict[str, tuple[str | None, str]] = {}
@@ -122,6 +209,8 @@ def map_bones(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
         kind = "mixamo"
     elif any(b == "spine01" for _, b in parsed.values()) and any(b == "thigh" for _, b in parsed.values()):
         kind = "unreal"
+    elif "spine.003" in parent and "upper_arm.L" in parent:
+        kind = "rigify_metarig"
     else:
         kind = "generic"
 
@@ -177,6 +266,11 @@ def map_bones(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
     chest = common(joints["L_Collar"] or joints["L_Shoulder"], joints["R_Collar"] or joints["R_Shoulder"])
     head = find(None, _HEAD)
     neck = find(None, _NECK)
+    if head is None and chest is not None:      # a spine numbered on past the chest: neck .. head
+        chain = _same_stem_chain(parent, chest)
+        head = chain[-1] if chain else None
+        if neck is None and len(chain) >= 2:
+            neck = chain[0]
     if neck is None and head is not None and parent.get(head) not in (None, chest):
         neck = parent.get(head)
     if chest is not None and pelvis is not None and pelvis in ancestors(chest):
@@ -197,6 +291,22 @@ def map_bones(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
         elif n is not None:
             seen.add(n)
     return BoneMap(out, (palms[0], palms[1]), kind)
+
+
+def _stem(name: str) -> str:
+    return re.sub(r"[._]?\d+$", "", name.rsplit(":", 1)[-1]).lower()
+
+
+def _same_stem_chain(parent: dict[str, str | None], start: str) -> list[str]:
+    """The bones below `start` that continue its name (`spine.003` -> `spine.004` -> ...), each the
+    only such child of the one before."""
+    chain, n = [], start
+    while True:
+        kids = [c for c, p in parent.items() if p == n and _stem(c) == _stem(start)]
+        if len(kids) != 1:
+            return chain
+        n = kids[0]
+        chain.append(n)
 
 
 def _is_below(parent: dict[str, str | None], bone: str, ancestor: str) -> bool:
