@@ -37,6 +37,17 @@ present descendant (L_j = G_ancestor^T G_j). The pelvis keys (rotation and locat
 but not animated) and the bone's Local Location option are honoured. Bones between mapped bones
 other than the pelvis's parent must stay at rest.
 
+Rigs driven by controls (a generated Rigify rig, Auto-Rig Pro). Their mapped bones (Rigify's `ORG-`
+bones) follow FK controls through helper bones and constraints, so keys go onto the controls an
+animator keys (`controls`, per joint), with the IK/FK switches set to FK and keyed (`switches`). The
+mapped bones' pose-space targets M_j (rotation W^T G_j C B_j, heads carried down the chain from the
+pelvis) give each control's target M_j B_j^-1 R_c (R_c its rest matrix: the control moves with its
+joint's bone as at rest). A control's parent is posed by constraints from other controls, so the
+targets are met by evaluation: per frame, controls in order of dependence (a control depends on the
+keyed controls among its parents and constraint targets, recursively), each level set from its
+parents' evaluated matrices (`PoseBone.matrix`) after a depsgraph update. Controls the others do
+not depend on (Rigify's `torso`) get location keys too; the rest rotation keys only.
+
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
 `distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
@@ -129,6 +140,88 @@ def _pelvis_keys(arm: bpy.types.Object, name: str, rot_arm: np.ndarray, pos_arm:
     return quats, locs
 
 
+def _sources(pb: bpy.types.PoseBone, arm: bpy.types.Object) -> list[str]:
+    """The bones of `arm` that pose bone `pb`'s pose is computed from: its parent and constraint targets."""
+    out = [pb.parent.name] if pb.parent is not None else []
+    for con in pb.constraints:
+        for obj, sub in ((getattr(con, "target", None), getattr(con, "subtarget", "")),
+                         (getattr(con, "pole_target", None), getattr(con, "pole_subtarget", "")),
+                         *((tg.target, tg.subtarget) for tg in getattr(con, "targets", ()))):
+            if obj == arm and sub:
+                out.append(sub)
+    return out
+
+
+def _control_levels(arm: bpy.types.Object, controls: list[str]) -> list[list[str]]:
+    """`controls` grouped by dependence: level k depends only on controls of levels below k (through
+    parents and same-armature constraint targets, recursively)."""
+    pose = arm.pose.bones
+    keyed = set(controls)
+    memo: dict[str, frozenset[str]] = {}
+
+    def upstream(name: str) -> frozenset[str]:
+        """The keyed controls bone `name`'s pose depends on, itself included when keyed."""
+        if name not in memo:
+            memo[name] = frozenset()      # a guard against constraint cycles
+            found = frozenset().union(*(upstream(n) for n in _sources(pose[name], arm) if n in pose))
+            memo[name] = found | ({name} if name in keyed else frozenset())
+        return memo[name]
+
+    level: dict[str, int] = {}
+
+    def rank(c: str) -> int:
+        if c not in level:
+            level[c] = 0
+            deps = {d for n in _sources(pose[c], arm) if n in pose for d in upstream(n)} - {c}
+            level[c] = 1 + max((rank(d) for d in deps), default=-1)
+        return level[c]
+
+    for c in controls:
+        rank(c)
+    return [[c for c in controls if level[c] == k] for k in range(max(level.values(), default=-1) + 1)]
+
+
+def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]]
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+    """Each control's basis rotation (T, 4) and, for the controls nothing keyed moves, location (T, 3)
+    that put it on its pose-space target (T, 4, 4), solved frame by frame in order of dependence
+    with the rig's own constraints evaluated (see the module docstring). The armature's action is
+    unassigned meanwhile, so it cannot override the pose being solved."""
+    pose = arm.pose.bones
+    for bone, prop, value in switches:
+        pose[bone][prop] = value
+    ad = arm.animation_data
+    saved = (ad.action, ad.action_slot) if ad is not None else (None, None)
+    if ad is not None and ad.action is not None:
+        ad.action = None
+    levels = _control_levels(arm, list(targets))
+    roots = set(levels[0]) if levels else set()
+    n = len(next(iter(targets.values())))
+    quats = {c: np.empty((n, 4)) for c in targets}
+    locs = {c: np.empty((n, 3)) for c in roots}
+    view_layer = bpy.context.view_layer
+    try:
+        view_layer.update()
+        for t in range(n):
+            for k, group in enumerate(levels):
+                if k:
+                    view_layer.update()
+                for c in group:
+                    pb = pose[c]
+                    pb.matrix = Matrix(targets[c][t].tolist())
+                    if c not in roots:
+                        pb.location = (0.0, 0.0, 0.0)
+                    else:
+                        locs[c][t] = tuple(pb.location)
+                    quats[c][t] = tuple(pb.matrix_basis.to_quaternion())
+    finally:
+        if ad is not None and saved[0] is not None:
+            ad.action = saved[0]
+            if saved[1] is not None:
+                ad.action_slot = saved[1]
+    return {c: (quats[c], locs.get(c)) for c in targets}
+
+
 def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str) -> None:
     """Replace the curve's keys by (x, y) with one interpolation (Bezier: auto-clamped handles)."""
     pts = fc.keyframe_points
@@ -211,7 +304,9 @@ def edit_curves(action: bpy.types.Action, interpolation: str = "LINEAR", angle_t
 def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarray, frame_start: int = 1,
                 name: str = "COUCH_bake", bone_names: list[str | None] | None = None,
                 info: str = "", rest_fix: np.ndarray | None = None, interpolation: str = "LINEAR",
-                angle_tolerance: float = 0.0, distance_tolerance: float = 0.0) -> bpy.types.Action:
+                angle_tolerance: float = 0.0, distance_tolerance: float = 0.0,
+                controls: list[str | None] | tuple[str | None, ...] = (),
+                switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = ()) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -220,14 +315,16 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     the motion puts them. `rest_fix` ((24, 3, 3), `find_rig(arm).rest_fix` for non-SMPL humanoids)
     turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`).
     `interpolation` and the tolerances (radians, metres; 0: a key on every frame) as in `edit_curves`;
-    the action's ``couch_keys`` holds (keys kept, keys of the full bake)."""
+    the action's ``couch_keys`` holds (keys kept, keys of the full bake). `controls` (the FK control per
+    joint, `find_rig(arm).controls`) and `switches` ((bone, property, FK value)): key those controls
+    instead of the mapped bones, with the switches keyed to FK (see the module docstring)."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
     n_joints = local.shape[1]
     if bone_names is None:
         rig = find_rig(arm)
-        bone_names, rest_fix = rig.bone_names, rig.rest_fix
+        bone_names, rest_fix, controls, switches = rig.bone_names, rig.rest_fix, rig.controls, rig.switches
     names: list[str | None] = list(bone_names)
     names = (names + [None] * n_joints)[:n_joints]
     missing = [n for n in names if n is not None and n not in arm.data.bones]
@@ -258,6 +355,25 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     pelvis_rot = np.einsum("ji,tjk,kl->til", w_rot, glob[:, 0], c @ rest_rot[0])
     quats[:, 0], root_loc = _pelvis_keys(arm, names[0], pelvis_rot, root_arm)
     quats = _continuous(quats)
+    channels: list[tuple[str, np.ndarray, np.ndarray | None]] = [
+        (names[j], quats[:, k], root_loc if j == 0 else None) for k, j in enumerate(present)]
+    if any(controls):
+        rest = np.array([np.array(arm.data.bones[names[j]].matrix_local) for j in present])
+        pose_rot = np.einsum("ji,tnjk,nkl->tnil", w_rot, glob[:, present], d)   # W^T G_j C B_j
+        m = np.zeros((t, len(present), 4, 4))
+        m[..., :3, :3], m[..., 3, 3] = pose_rot, 1.0
+        m[:, 0, :3, 3] = root_arm
+        slot_of = {j: k for k, j in enumerate(present)}
+        for k, j in enumerate(present[1:], 1):      # heads carried down the chain, as the rest pose has them
+            a = slot_of[_present_ancestor(names, j)]
+            m[:, k, :3, 3] = (m[:, a] @ np.linalg.inv(rest[a]) @ rest[k][:, 3])[:, :3]
+        targets = {}
+        for k, j in enumerate(present):
+            c = controls[j] if j < len(controls) else None
+            if c and c in arm.pose.bones:
+                targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
+        solved = _solve_controls(arm, targets, list(switches))
+        channels = [(c, _continuous(q), loc) for c, (q, loc) in solved.items()]
 
     action = bpy.data.actions.new(name)
     action[BAKE_PROPERTY] = True
@@ -287,11 +403,14 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                                      channel_error(prop, w_scale), first_share(prop))
         counts[1] += t * values.shape[1]
 
-    for k, j in enumerate(present):
-        n = names[j]
-        path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, quats[:, k])
+    for n, q, loc in channels:
+        path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, q)
         key(f'pose.bones["{n}"].{path}', values, n)
-    key(f'pose.bones["{names[0]}"].location', root_loc, names[0])
+        if loc is not None:
+            key(f'pose.bones["{n}"].location', loc, n)
+    for bone, prop, value in switches if any(controls) else ():
+        fc = bag.fcurves.new(f'pose.bones["{bone}"]["{prop}"]', index=0, group_name=bone)
+        _write_keys(fc, frames[:1], np.array([value]), "CONSTANT")
     action["couch_keys"] = counts
     scene = bpy.context.scene
     scene.frame_end = max(scene.frame_end, frame_start + t - 1)

@@ -645,14 +645,15 @@ class COUCH_OT_bake(_Operator):
 
         fps = scene_fps(scene)
         local_rot, pelvis = resample_motion(motion.local_rot, motion.pelvis, motion.fps, fps)
-        rest_fix = None
+        rest_fix, controls = None, {}
         if arm is None:
             arm = _create_body(body.height, couch_collection(context))
             names = None
         else:
             names, rest_fix = list(info.bone_names), info.rest_fix
+            controls = {"controls": info.controls, "switches": info.switches}
         action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
-                             name=f"COUCH_{chair.name}_{s.seed}", bone_names=names, rest_fix=rest_fix,
+                             name=f"COUCH_{chair.name}_{s.seed}", bone_names=names, rest_fix=rest_fix, **controls,
                              info=f"{chair.name}, seed {s.seed}, {s.style}, {float(s.seconds):g} s at {fps:g} fps"
                                   f"{', stand up' if s.stand_up else ''}", **curve_options(s))
         first, last = int(s.frame_start), int(s.frame_start) + len(pelvis) - 1
@@ -773,6 +774,7 @@ class COUCH_OT_bake_variants(_Operator):
                 raise UserError(f"Variant {k} has non-finite poses: try another seed or start.")
         fps = scene_fps(scene)
         names, rest_fix = (None, None) if arm is None else (list(info.bone_names), info.rest_fix)
+        controls = {} if arm is None else {"controls": info.controls, "switches": info.switches}
         if arm is None:
             arm = _create_body(body.height, couch_collection(context))
         actions = []
@@ -780,6 +782,7 @@ class COUCH_OT_bake_variants(_Operator):
             local_rot, pelvis = resample_motion(m.local_rot, m.pelvis, m.fps, fps)
             actions.append(bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
                                        name=f"COUCH_{chair.name}_{s.seed}_v{k}", bone_names=names, rest_fix=rest_fix,
+                                       **controls,
                                        info=f"{chair.name}, seed {s.seed}, variant {k}: {label}, {st}, "
                                             f"{float(s.seconds):g} s at {fps:g} fps"
                                             f"{', stand up' if s.stand_up else ''}", **curve_options(s)))

@@ -37,7 +37,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
-from ..core.retarget_map import JOINT_ROLES, check_hierarchy, map_bones
+from ..core.retarget_map import JOINT_ROLES, check_hierarchy, map_bones, mapping_hierarchy
 from ..core.skeleton import (
     FOOT_JOINT_HEIGHT_FRACTION,
     HEAD_TOP_FRACTION,
@@ -71,6 +71,8 @@ class RigInfo:
     scale: float = 1.0             # the armature object's world scale (0.01 for a centimetre rig)
     rest_fix: np.ndarray | None = None   # (24, 3, 3) K_j: the rig's rest bone j turned into SMPL's T-pose
     palms: tuple[str | None, str | None] = (None, None)  # bones whose heads are the palms (other rigs)
+    controls: tuple[str | None, ...] = ()  # the FK control an animator keys per joint (Rigify, Auto-Rig Pro)
+    switches: tuple[tuple[str, str, float], ...] = ()   # (pose bone, property, value): IK/FK switches set to FK
 
 
 # ----------------------------------------------------------------------------------- the own rig
@@ -485,7 +487,7 @@ def find_rig(arm: bpy.types.Object, mapping: dict[str, str] | None = None) -> Ri
     user when the armature cannot be driven."""
     if arm is None or arm.type != "ARMATURE":
         raise RigError(f"'{getattr(arm, 'name', None)}' is not an armature: pick a humanoid armature (SMPL, SMPL-X, "
-                       "Mixamo, Unreal mannequin, Rigify deform bones or Left/Right, .L/.R, _l/_r names), or press "
+                       "Mixamo, Unreal mannequin, Rigify, Auto-Rig Pro or Left/Right, .L/.R, _l/_r names), or press "
                        "Create SMPL body.")
     conv, prefix, names = _match_bones(arm)
     found = sum(names[j] is not None for j in _REQUIRED)
@@ -496,9 +498,9 @@ def find_rig(arm: bpy.types.Object, mapping: dict[str, str] | None = None) -> Ri
     missing = [f"{prefix}{_CONVENTIONS[conv][j]}" for j in _REQUIRED if names[j] is None]
     if missing:
         raise RigError(f"Armature '{arm.name}' is missing the SMPL bones {', '.join(missing)} (as {conv.upper()} "
-                       "names them). Pick a humanoid armature (SMPL, SMPL-X, Mixamo, Unreal mannequin, Rigify deform "
-                       "bones or Left/Right, .L/.R, _l/_r names), map its bones in COUCH > Body > Bone mapping, or "
-                       "press Create SMPL body.")
+                       "names them). Pick a humanoid armature (SMPL, SMPL-X, Mixamo, Unreal mannequin, Rigify, "
+                       "Auto-Rig Pro or Left/Right, .L/.R, _l/_r names), map its bones in COUCH > Body > Bone "
+                       "mapping, or press Create SMPL body.")
     if conv == "smpl" and prefix == "" and HEIGHT_PROPERTY in arm:
         conv = "couch"
     _check_hierarchy(arm, names)
@@ -573,8 +575,9 @@ def _find_humanoid(arm: bpy.types.Object, mapping: dict[str, str] | None) -> Rig
     if missing:
         raise RigError(f"Armature '{arm.name}' is missing bones for the {', '.join(missing)}. Set them in COUCH > "
                        "Body > Bone mapping, or pick a humanoid rig (SMPL, SMPL-X, Mixamo, Unreal mannequin, "
-                       "Rigify deform bones or Left/Right, .L/.R, _l/_r names).")
-    wrong = check_hierarchy(names, {b.name: (b.parent.name if b.parent else None) for b in arm.data.bones})
+                       "Rigify, Auto-Rig Pro or Left/Right, .L/.R, _l/_r names).")
+    bones = [(b.name, b.parent.name if b.parent else None) for b in arm.data.bones]
+    wrong = check_hierarchy(names, mapping_hierarchy(bones))
     if wrong:
         raise RigError(f"Armature '{arm.name}' is not parented like a humanoid: {'; '.join(wrong)}. Fix the bone "
                        "mapping in COUCH > Body > Bone mapping.")
@@ -607,5 +610,9 @@ def _find_humanoid(arm: bpy.types.Object, mapping: dict[str, str] | None) -> Rig
                        "left / right bones in COUCH > Body > Bone mapping.")
     height = float((tposed[JOINT_INDEX["Head"], 2] - tposed[:, 2].min())
                    / (1.0 - HEAD_TOP_FRACTION - FOOT_JOINT_HEIGHT_FRACTION))
-    kind = map_bones([(b.name, b.parent.name if b.parent else None) for b in arm.data.bones]).kind
-    return RigInfo(names, Body(offsets, height), kind, "", scale, fix, palms)
+    auto_map = map_bones(bones)
+    controls = tuple(auto_map.controls)
+    if controls and not any(controls[j] for j, n in enumerate(names) if n is not None):
+        controls = ()
+    return RigInfo(names, Body(offsets, height), auto_map.kind, "", scale, fix, palms, controls,
+                   tuple(auto_map.switches) if controls else ())

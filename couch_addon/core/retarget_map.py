@@ -149,7 +149,8 @@ def is_rigify_rig(names: Sequence[str]) -> bool:
 def _rigify_org_bones(bones: Sequence[tuple[str, str | None]]) -> list[tuple[str, str | None]]:
     """A generated Rigify rig's `ORG-` bones, unprefixed, with the metarig's hierarchy: a numbered
     bone's parent is its predecessor (`spine.002` -> `spine.001`, `spine.001` -> `spine`), any other
-    bone's its nearest `ORG-` ancestor (the spine's ORG bones hang off tweak controls)."""
+    bone's its nearest `ORG-` ancestor (the spine's ORG bones hang off tweak controls; a `DEF-` bone on
+    the way stands for its ORG bone: the palm's ORG bones hang off `DEF-hand`)."""
     parent = dict(bones)
     org = {n[4:] for n, _ in bones if n.startswith("ORG-")}
     out = []
@@ -166,9 +167,21 @@ def _rigify_org_bones(bones: Sequence[tuple[str, str | None]]) -> list[tuple[str
                 continue
         p = parent.get(n)
         while p is not None and not p.startswith("ORG-"):
+            if p.startswith("DEF-") and p[4:] in org:     # a deform bone stands for its ORG bone
+                p = "ORG-" + p[4:]
+                break
             p = parent.get(p)
         out.append((base, p[4:] if p else None))
     return out
+
+
+def mapping_hierarchy(bones: Sequence[tuple[str, str | None]]) -> dict[str, str | None]:
+    """Each bone's parent as the mapping reads it: the rig's own, except on a generated Rigify rig,
+    whose `ORG-` bones get the metarig's hierarchy (see `_rigify_org_bones`)."""
+    parent = dict(bones)
+    if is_rigify_rig(list(parent)):
+        parent.update({f"ORG-{n}": (f"ORG-{p}" if p else None) for n, p in _rigify_org_bones(bones)})
+    return parent
 
 
 def _controls(table: dict[str, str], have: set[str]) -> list[str | None]:

@@ -160,7 +160,7 @@ def _generated_rigify() -> list[tuple[str, str | None]]:
     bones += [("DEF-" + n, "root" if p is None else "DEF-" + p) for n, p in METARIG[:4]]
     for s in "LR":
         org = [(n, p) for n, p in METARIG[7:] if n.endswith(s)]
-        bones += [("ORG-" + n, "ORG-" + p) for n, p in org]
+        bones += [("ORG-" + n, ("DEF-" if n.startswith("f_middle") else "ORG-") + p) for n, p in org]
         bones += [("DEF-" + n, "ORG-" + p) for n, p in org]
         bones += [(f"DEF-thigh.{s}.001", f"DEF-thigh.{s}"), (f"shoulder.{s}", "ORG-spine.003"),
                   (f"upper_arm_parent.{s}", f"ORG-shoulder.{s}"), (f"MCH-upper_arm_parent.{s}", f"ORG-shoulder.{s}"),
