@@ -45,8 +45,10 @@ pelvis) give each control's target M_j B_j^-1 R_c (R_c its rest matrix: the cont
 joint's bone as at rest). A control's parent is posed by constraints from other controls, so the
 targets are met by evaluation: per frame, controls in order of dependence (a control depends on the
 keyed controls among its parents and constraint targets, recursively), each level set from its
-parents' evaluated matrices (`PoseBone.matrix`) after a depsgraph update. Controls the others do
-not depend on (Rigify's `torso`) get location keys too; the rest rotation keys only.
+parents' evaluated matrices (`PoseBone.matrix`) after a depsgraph update; a control whose parent
+moves rigidly with one other control (found by posing the controls at random) needs no evaluation
+and is solved for all frames at once. Controls that depend on no other (Rigify's `torso`) get
+location keys too; the rest rotation keys only.
 
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
@@ -63,7 +65,7 @@ from collections.abc import Callable
 import bpy
 import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
-from mathutils import Euler, Matrix, Quaternion
+from mathutils import Euler, Matrix, Quaternion, Vector
 
 from ..core.key_reduction import add_worst, channel_bound, channel_error, first_share, keep_channel
 from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
@@ -152,41 +154,89 @@ def _sources(pb: bpy.types.PoseBone, arm: bpy.types.Object) -> list[str]:
     return out
 
 
-def _control_levels(arm: bpy.types.Object, controls: list[str]) -> list[list[str]]:
-    """`controls` grouped by dependence: level k depends only on controls of levels below k (through
-    parents and same-armature constraint targets, recursively)."""
+def _control_deps(arm: bpy.types.Object, controls: list[str]) -> dict[str, frozenset[str]]:
+    """Per control, the other controls its pose is computed from (through parents and same-armature
+    constraint targets, recursively)."""
     pose = arm.pose.bones
     keyed = set(controls)
     memo: dict[str, frozenset[str]] = {}
 
     def upstream(name: str) -> frozenset[str]:
-        """The keyed controls bone `name`'s pose depends on, itself included when keyed."""
+        """The controls bone `name`'s pose depends on, itself included when it is one."""
         if name not in memo:
             memo[name] = frozenset()      # a guard against constraint cycles
             found = frozenset().union(*(upstream(n) for n in _sources(pose[name], arm) if n in pose))
             memo[name] = found | ({name} if name in keyed else frozenset())
         return memo[name]
 
+    return {c: frozenset(d for n in _sources(pose[c], arm) if n in pose for d in upstream(n)) - {c}
+            for c in controls}
+
+
+def _levels(deps: dict[str, frozenset[str]], among: list[str]) -> list[list[str]]:
+    """`among` grouped by dependence on each other: level k depends only on levels below k."""
     level: dict[str, int] = {}
+    inside = set(among)
 
     def rank(c: str) -> int:
         if c not in level:
             level[c] = 0
-            deps = {d for n in _sources(pose[c], arm) if n in pose for d in upstream(n)} - {c}
-            level[c] = 1 + max((rank(d) for d in deps), default=-1)
+            level[c] = 1 + max((rank(d) for d in deps[c] & inside), default=-1)
         return level[c]
 
-    for c in controls:
+    for c in among:
         rank(c)
-    return [[c for c in controls if level[c] == k] for k in range(max(level.values(), default=-1) + 1)]
+    return [[c for c in among if level[c] == k] for k in range(max(level.values(), default=-1) + 1)]
+
+
+def _rigid_parents(arm: bpy.types.Object, deps: dict[str, frozenset[str]], order: list[str]
+                   ) -> dict[str, tuple[str | None, np.ndarray | None]]:
+    """The controls whose parent's pose is a fixed transform X of one other control u's (or fixed):
+    c -> (u, X) with parent pose = pose(u) X (u None: X is the parent's pose; X None: no parent).
+    Found by posing every control at random twice and comparing with the current pose."""
+    pose = arm.pose.bones
+    view_layer = bpy.context.view_layer
+    rank = {c: k for k, c in enumerate(order)}
+    nearest = {c: max(deps[c], key=rank.__getitem__) if deps[c] else None for c in order}
+
+    def offsets() -> dict[str, np.ndarray | None]:
+        view_layer.update()
+        out: dict[str, np.ndarray | None] = {}
+        for c in order:
+            parent, u = pose[c].parent, nearest[c]
+            if parent is None:
+                out[c] = None
+                continue
+            p = np.array(parent.matrix)
+            out[c] = p if u is None else np.linalg.inv(np.array(pose[u].matrix)) @ p
+        return out
+
+    saved = {c: pose[c].matrix_basis.copy() for c in order}
+    base = offsets()
+    rigid = set(order)
+    rng = np.random.default_rng(0)
+    try:
+        for _ in range(2):
+            for c in order:
+                axis = Vector(rng.normal(size=3)).normalized()
+                pose[c].matrix_basis = Matrix.Rotation(float(rng.uniform(0.3, 0.8)), 4, axis)
+            trial = offsets()
+            rigid = {c for c in rigid if base[c] is None or np.allclose(trial[c], base[c], atol=1e-5)}
+    finally:
+        for c, m in saved.items():
+            pose[c].matrix_basis = m
+        view_layer.update()
+    return {c: (nearest[c], base[c]) for c in order if c in rigid}
 
 
 def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]]
                     ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """Each control's basis rotation (T, 4) and, for the controls nothing keyed moves, location (T, 3)
-    that put it on its pose-space target (T, 4, 4), solved frame by frame in order of dependence
-    with the rig's own constraints evaluated (see the module docstring). The armature's action is
-    unassigned meanwhile, so it cannot override the pose being solved."""
+    that put it on its pose-space target (T, 4, 4). Controls whose parent moves rigidly with one other
+    control (most FK chains) are solved for every frame at once from that control's target; the others
+    (parents blended by constraints, e.g. Rigify's neck and head) frame by frame, in order of
+    dependence, from their parents' evaluated matrices. The armature's action is unassigned meanwhile,
+    so it cannot override the pose being solved."""
     pose = arm.pose.bones
     for bone, prop, value in switches:
         pose[bone][prop] = value
@@ -194,32 +244,49 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
     saved = (ad.action, ad.action_slot) if ad is not None else (None, None)
     if ad is not None and ad.action is not None:
         ad.action = None
-    levels = _control_levels(arm, list(targets))
-    roots = set(levels[0]) if levels else set()
-    n = len(next(iter(targets.values())))
-    quats = {c: np.empty((n, 4)) for c in targets}
-    locs = {c: np.empty((n, 3)) for c in roots}
+    controls = list(targets)
+    deps = _control_deps(arm, controls)
+    order = [c for group in _levels(deps, controls) for c in group]
+    n = len(targets[controls[0]])
+    basis = {c: np.empty((n, 4, 4)) for c in controls}
+    roots = {c for c in controls if not deps[c]}
     view_layer = bpy.context.view_layer
     try:
-        view_layer.update()
-        for t in range(n):
-            for k, group in enumerate(levels):
-                if k:
-                    view_layer.update()
+        rigid = _rigid_parents(arm, deps, order)
+        for c in order:                       # rigid parents: every frame from the targets
+            if c not in rigid:
+                continue
+            u, x = rigid[c]
+            bone = arm.data.bones[c]
+            kwargs: dict[str, Matrix] = {}
+            for t in range(n):
+                if x is not None:
+                    parent = x if u is None else targets[u][t] @ x
+                    kwargs = {"parent_matrix": Matrix(parent.tolist()), "parent_matrix_local": bone.parent.matrix_local}
+                basis[c][t] = bone.convert_local_to_pose(Matrix(targets[c][t].tolist()), bone.matrix_local,
+                                                         invert=True, **kwargs)
+        free = [c for c in order if c not in rigid]
+        levels = _levels(deps, free)
+        for t in range(n if free else 0):     # the others: evaluated frame by frame
+            for c in rigid:
+                pose[c].matrix_basis = Matrix(basis[c][t].tolist())
+            for group in levels:
+                view_layer.update()
                 for c in group:
-                    pb = pose[c]
-                    pb.matrix = Matrix(targets[c][t].tolist())
+                    pose[c].matrix = Matrix(targets[c][t].tolist())
                     if c not in roots:
-                        pb.location = (0.0, 0.0, 0.0)
-                    else:
-                        locs[c][t] = tuple(pb.location)
-                    quats[c][t] = tuple(pb.matrix_basis.to_quaternion())
+                        pose[c].location = (0.0, 0.0, 0.0)
+                    basis[c][t] = np.array(pose[c].matrix_basis)
     finally:
         if ad is not None and saved[0] is not None:
             ad.action = saved[0]
             if saved[1] is not None:
                 ad.action_slot = saved[1]
-    return {c: (quats[c], locs.get(c)) for c in targets}
+    out: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+    for c in controls:
+        out[c] = (matrix_to_quat(basis[c][:, :3, :3] / np.linalg.norm(basis[c][:, :3, :3], axis=1, keepdims=True)),
+                  basis[c][:, :3, 3].copy() if c in roots else None)
+    return out
 
 
 def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str) -> None:
