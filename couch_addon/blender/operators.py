@@ -921,14 +921,83 @@ class COUCH_OT_auto_map(_Operator):
         if arm is None:
             raise UserError("No armature to map: pick the armature in COUCH > Body.")
         mapping = bone_mapping(arm)
-        s.bone_map.clear()
-        for joint, bone in mapping.items():
-            item = s.bone_map.add()
-            item.joint, item.bone = joint, bone
-        s.bone_map_rig = arm.name
+        _fill_bone_map(s, arm, mapping)
         unmapped = [JOINT_ROLES[j] for j, b in mapping.items() if not b]
         note = f"; not found: {', '.join(unmapped)}" if unmapped else ""
         self.report({"INFO"}, f"Mapped {len(mapping) - len(unmapped)} of {len(mapping)} joints of '{arm.name}'{note}")
+        return {"FINISHED"}
+
+
+def _fill_bone_map(s: Any, arm: bpy.types.Object, mapping: dict[str, str]) -> None:
+    s.bone_map.clear()
+    for joint, bone in mapping.items():
+        item = s.bone_map.add()
+        item.joint, item.bone = joint, bone
+    s.bone_map_rig = arm.name
+
+
+class COUCH_OT_save_bone_map_preset(_Operator):
+    """Save the armature's bone mapping as a preset (a JSON file in the user presets folder), to load it
+    onto other characters built on the same rig"""
+
+    bl_idname = "couch.save_bone_map_preset"
+    bl_label = "Save preset"
+
+    name: bpy.props.StringProperty(name="Name", description="The preset's name (default: Preset name in the panel)")
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from .bone_map_presets import PresetError, save_preset
+        from .rig import bone_mapping
+
+        s = settings(context)
+        arm = _alive(s.armature)
+        if arm is None:
+            raise UserError(rpt_("No armature: pick the armature whose bone mapping to save in COUCH > Body."))
+        if s.bone_map_rig == arm.name and len(s.bone_map):
+            mapping = {it.joint: it.bone for it in s.bone_map}
+        else:
+            mapping = bone_mapping(arm)
+        name = self.name or s.bone_map_preset or arm.name
+        try:
+            path = save_preset(name, mapping)
+        except (PresetError, OSError) as e:
+            raise UserError(str(e)) from e
+        s.bone_map_preset = path.stem
+        self.report({"INFO"}, rpt_("Saved the bone mapping of '{}' as preset '{}' ({})").format(arm.name, path.stem,
+                                                                                               path))
+        return {"FINISHED"}
+
+
+class COUCH_OT_load_bone_map_preset(_Operator):
+    """Fill the bone mapping list from a saved preset (joints whose preset bone this armature lacks get
+    the automatic guess)"""
+
+    bl_idname = "couch.load_bone_map_preset"
+    bl_label = "Load preset"
+
+    name: bpy.props.StringProperty(name="Name", description="The preset to load")
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from .bone_map_presets import PresetError, apply_preset, load_preset
+        from .rig import bone_mapping
+
+        s = settings(context)
+        arm = _alive(s.armature)
+        if arm is None:
+            raise UserError(rpt_("No armature: pick the armature to map in COUCH > Body."))
+        try:
+            preset = load_preset(self.name or s.bone_map_preset)
+        except PresetError as e:
+            raise UserError(str(e)) from e
+        mapping, absent = apply_preset(preset, set(arm.data.bones.keys()), bone_mapping(arm))
+        _fill_bone_map(s, arm, mapping)
+        s.bone_map_preset = self.name or s.bone_map_preset
+        if absent:
+            self.report({"WARNING"}, rpt_("Preset '{}' loaded onto '{}'; its bones for {} are not in this armature: "
+                                          "the automatic guess is used there").format(
+                s.bone_map_preset, arm.name, ", ".join(absent)))
+        else:
+            self.report({"INFO"}, rpt_("Preset '{}' loaded onto '{}'").format(s.bone_map_preset, arm.name))
         return {"FINISHED"}
 
 
@@ -961,7 +1030,7 @@ classes = (
     COUCH_OT_estimate_chair, COUCH_OT_flip_front, COUCH_OT_add_start, COUCH_OT_add_contacts,
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
     COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_playblast, COUCH_OT_use_take,
-    COUCH_OT_auto_map,
+    COUCH_OT_auto_map, COUCH_OT_save_bone_map_preset, COUCH_OT_load_bone_map_preset,
 )
 
 

@@ -134,6 +134,22 @@ class VIEW3D_PT_couch_body(_SubPanel, bpy.types.Panel):
             _hint(layout, "No armature: Bake creates a body of this height")
 
 
+class COUCH_MT_bone_map_presets(bpy.types.Menu):
+    """The saved bone mapping presets; choosing one fills the mapping list."""
+
+    bl_label = "Bone mapping presets"
+    bl_idname = "COUCH_MT_bone_map_presets"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        from .bone_map_presets import preset_names
+
+        names = preset_names()
+        if not names:
+            self.layout.label(text="No presets yet: type a name and press +", icon="INFO")
+        for name in names:
+            self.layout.operator("couch.load_bone_map_preset", text=name).name = name
+
+
 class VIEW3D_PT_couch_bone_map(_SubPanel, bpy.types.Panel):
     bl_label = "Bone mapping"
     bl_idname = "VIEW3D_PT_couch_bone_map"
@@ -150,6 +166,10 @@ class VIEW3D_PT_couch_bone_map(_SubPanel, bpy.types.Panel):
             _hint(layout, "Pick an armature to map its bones")
             return
         layout.operator("couch.auto_map", icon="BONE_DATA")
+        row = layout.row(align=True)
+        row.menu(COUCH_MT_bone_map_presets.bl_idname, text="Load preset", icon="PRESET")
+        row.prop(s, "bone_map_preset", text="")
+        row.operator("couch.save_bone_map_preset", text="", icon="ADD")
         if s.bone_map_rig != arm.name or not len(s.bone_map):
             _hint(layout, "Automatic mapping by names; press Auto-map to see and edit it")
             return
@@ -253,7 +273,7 @@ class VIEW3D_PT_couch_bake(_SubPanel, bpy.types.Panel):
         layout.operator("couch.playblast", icon="RENDER_ANIMATION")
 
 
-lists = (COUCH_UL_takes,)
+lists = (COUCH_UL_takes, COUCH_MT_bone_map_presets)
 classes = (VIEW3D_PT_couch, VIEW3D_PT_couch_chair, VIEW3D_PT_couch_start, VIEW3D_PT_couch_contacts,
            VIEW3D_PT_couch_body, VIEW3D_PT_couch_bone_map, VIEW3D_PT_couch_options, VIEW3D_PT_couch_bake)
 

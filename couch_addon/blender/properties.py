@@ -173,6 +173,10 @@ class CouchSettings(bpy.types.PropertyGroup):
         description="Which bone of the armature plays each SMPL joint (Auto-map fills it; used for this armature)")
     bone_map_rig: StringProperty(
         name="Mapped armature", description="The armature the bone mapping was made for")
+    bone_map_preset: StringProperty(
+        name="Preset name", default="",
+        description="The name Save preset stores the bone mapping under (a JSON file in the user presets folder, "
+                    "presets/couch/bone_maps)")
     take_index: IntProperty(
         name="Take", default=-1, min=-1, update=_take_chosen,
         description="The take in the list (an index into the file's actions); choosing one plays it")

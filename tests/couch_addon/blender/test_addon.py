@@ -125,6 +125,10 @@ class _Layout:
     def label(self, text: str = "", **_: Any) -> None:
         self.log["labels"].append(text)
 
+    def menu(self, idname: str, **_: Any) -> None:
+        assert hasattr(bpy.types, idname), idname      # a registered menu
+        self.log.setdefault("menus", []).append(idname)
+
     def prop_search(self, data: Any, name: str, search_data: Any, search_prop: str, **_: Any) -> None:
         assert name in data.bl_rna.properties and search_prop in search_data.bl_rna.properties, (name, search_prop)
         self.log["props"].append(name)
