@@ -18,7 +18,14 @@ from couch_addon.blender.bake import bake_action  # noqa: E402
 from couch_addon.blender.rig import RigError, find_rig  # noqa: E402
 from couch_addon.core.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, forward_kinematics, make_body  # noqa: E402
 from tests.couch_addon.blender.test_smpl_rigs import _test_motion, _world_heads  # noqa: E402
-from tests.couch_addon.core.test_retarget_map import DOT_LR, LEFT_RIGHT, MIXAMO, ROLE_OF, UNREAL  # noqa: E402
+from tests.couch_addon.core.test_retarget_map import (  # noqa: E402
+    AUTO_RIG_PRO,
+    DOT_LR,
+    LEFT_RIGHT,
+    MIXAMO,
+    ROLE_OF,
+    UNREAL,
+)
 
 pytestmark = pytest.mark.usefixtures("addon")
 
@@ -97,6 +104,7 @@ KINDS = {
     "unreal_a_pose_cm_facing_plus_y": (UNREAL, dict(a_pose=True, cm=True, roll=0.7, face_plus_y=True)),
     "dot_lr_t_pose_rolled": (DOT_LR, dict(roll=-1.1)),
     "left_right_a_pose": (LEFT_RIGHT, dict(a_pose=True, roll=0.3)),
+    "auto_rig_pro_a_pose_rolled": (AUTO_RIG_PRO, dict(a_pose=True, roll=0.4)),
 }
 
 
@@ -124,6 +132,61 @@ def test_evaluated_bones_are_fk_on_the_rigs_own_body(kind: str) -> None:
         heads = _world_heads(arm, [mapped[j] for j in idx], 1 + f)
         err = np.linalg.norm(heads - joints[f, idx], axis=-1)
         assert err.max() < 1e-3, (kind, f, JOINT_NAMES[idx[int(err.argmax())]], float(err.max()))
+
+
+def auto_rig_pro_with_fk_controls() -> bpy.types.Object:
+    """An Auto-Rig Pro stand-in: its deform bones (`root.x`, `thigh.l`, `arm.l` ...) in an A-pose, each
+    following its FK control (`c_root_master.x`, `c_thigh_fk.l`, `c_arm_fk.l` ...: the same rest,
+    parented like the deform bones) by a Copy Transforms constraint, the IK/FK switches at IK."""
+    from couch_addon.core.retarget_map import _ARP_CONTROLS
+
+    arm = humanoid_rig(AUTO_RIG_PRO, a_pose=True, roll=0.4, name="ARP")
+    deform = {j: AUTO_RIG_PRO[ROLE_OF[j]] for j in JOINT_NAMES if not j.endswith("_Hand")}
+    control = {deform[j]: _ARP_CONTROLS[j] for j in deform}
+    bpy.ops.object.mode_set(mode="EDIT")
+    eb = arm.data.edit_bones
+    for name in deform.values():           # parents first: deform follows SMPL order
+        c = eb.new(control[name])
+        c.head, c.tail, c.roll = eb[name].head, eb[name].tail, eb[name].roll
+        parent = eb[name].parent
+        c.parent = eb[control[parent.name]] if parent is not None and parent.name in control else None
+    for side in "lr":
+        for ik in ("c_hand_ik", "c_foot_ik"):
+            b = eb.new(f"{ik}.{side}")
+            b.head, b.tail = (0.0, 0.0, 0.0), (0.0, 0.0, 0.1)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for name in deform.values():
+        con = arm.pose.bones[name].constraints.new("COPY_TRANSFORMS")
+        con.target, con.subtarget = arm, control[name]
+    for side in "lr":
+        for ik in ("c_hand_ik", "c_foot_ik"):
+            arm.pose.bones[f"{ik}.{side}"]["ik_fk_switch"] = 0.0
+    bpy.context.view_layer.update()
+    return arm
+
+
+def test_auto_rig_pro_is_baked_onto_its_fk_controls() -> None:
+    from couch_addon.blender.bake import action_fcurves
+
+    arm = auto_rig_pro_with_fk_controls()
+    arm.location = (-0.5, 0.3, 0.0)
+    bpy.context.view_layer.update()
+    info = find_rig(arm)
+    assert info.convention == "autorigpro" and info.bone_names[JOINT_INDEX["L_Knee"]] == "leg.l"
+    assert dict(zip(JOINT_NAMES, info.controls, strict=True))["L_Shoulder"] == "c_arm_fk.l"
+    local, root = _test_motion()
+    action = bake_action(arm, local, root, bone_names=info.bone_names, rest_fix=info.rest_fix,
+                         controls=info.controls, switches=info.switches)
+    keyed = {fc.data_path.split('"')[1] for fc in action_fcurves(action)}
+    assert all(n.startswith("c_") for n in keyed) and "c_arm_fk.l" in keyed and "c_hand_ik.r" in keyed, keyed
+    _, joints = forward_kinematics(local, root, info.body.offsets)
+    mapped = {j: n for j, n in enumerate(info.bone_names) if n is not None}
+    mapped[JOINT_INDEX["L_Hand"]], mapped[JOINT_INDEX["R_Hand"]] = info.palms
+    idx = sorted(mapped)
+    for f in range(len(local)):
+        err = np.linalg.norm(_world_heads(arm, [mapped[j] for j in idx], 1 + f) - joints[f, idx], axis=-1)
+        assert err.max() < 1e-3, (f, JOINT_NAMES[idx[int(err.argmax())]], float(err.max()))
+    assert arm.pose.bones["c_foot_ik.l"]["ik_fk_switch"] == 1.0
 
 
 def test_error_names_roles_not_invented_bones() -> None:
@@ -168,7 +231,8 @@ def _palm_pelvis_feet(s: Any, arm: bpy.types.Object, palms: tuple[str, str], fee
     return out
 
 
-@pytest.mark.parametrize("kind", ["mixamo_a_pose_y_axis_cm", "unreal_a_pose_cm_facing_plus_y"])
+@pytest.mark.parametrize("kind", ["mixamo_a_pose_y_axis_cm", "unreal_a_pose_cm_facing_plus_y",
+                                  "auto_rig_pro_a_pose_rolled"])
 def test_full_bake_on_a_humanoid_rig(addon: Any, kind: str) -> None:
     from tests.couch_addon.blender.test_addon import chair_object
 
