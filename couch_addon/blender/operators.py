@@ -913,7 +913,7 @@ class COUCH_OT_auto_map(_Operator):
     bl_label = "Auto-map bones"
 
     def run(self, context: bpy.types.Context) -> set[str]:
-        from ..core.retarget_map import JOINT_ROLES
+        from ..core.retarget_map import JOINT_ROLES, map_bones
         from .rig import bone_mapping
 
         s = settings(context)
@@ -924,6 +924,10 @@ class COUCH_OT_auto_map(_Operator):
         _fill_bone_map(s, arm, mapping)
         unmapped = [JOINT_ROLES[j] for j, b in mapping.items() if not b]
         note = f"; not found: {', '.join(unmapped)}" if unmapped else ""
+        auto = map_bones([(b.name, b.parent.name if b.parent else None) for b in arm.data.bones])
+        if any(auto.controls):
+            note += rpt_("; a {} rig: Bake keys its FK controls ({} ...) with IK/FK set to FK").format(
+                auto.kind, ", ".join(c for c in auto.controls if c)[:60])
         self.report({"INFO"}, f"Mapped {len(mapping) - len(unmapped)} of {len(mapping)} joints of '{arm.name}'{note}")
         return {"FINISHED"}
 

@@ -94,6 +94,13 @@ def test_generated_rig_is_baked_onto_its_fk_controls(rigify: Any) -> None:
     print(f"rigify generated rig: DEF heads within {worst * 1000:.3f} mm of the motion")
     for bone in ("upper_arm_parent.L", "thigh_parent.R"):
         assert rig.pose.bones[bone]["IK_FK"] == 1.0
+    from couch_addon.blender import operators as ops
+    from tests.couch_addon.blender.test_addon_errors import _call
+
+    rigify.armature = rig
+    result, reports = _call(ops.COUCH_OT_auto_map)
+    assert result == {"FINISHED"} and "Bake keys its FK controls" in reports[0][1], reports
+    assert {it.joint: it.bone for it in rigify.bone_map}["L_Elbow"] == "ORG-forearm.L"
 
 
 def test_metarig_bakes_directly(rigify: Any) -> None:
