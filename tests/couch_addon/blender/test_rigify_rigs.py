@@ -70,9 +70,17 @@ def _check_heads(arm: bpy.types.Object, bones: dict[int, str], local: np.ndarray
     return worst
 
 
-def test_generated_rig_is_baked_onto_its_fk_controls(rigify: Any) -> None:
+@pytest.mark.parametrize("variant", ["plain", "limbs_follow_root_turned_scaled"])
+def test_generated_rig_is_baked_onto_its_fk_controls(rigify: Any, variant: str) -> None:
+    import math
+
     rig = generated_rig()
     rig.location = (0.4, -0.6, 0.0)
+    if variant != "plain":     # FK limbs keeping the root's rotation (constraint-blended parents), any transform
+        for bone in ("upper_arm_parent.L", "upper_arm_parent.R", "thigh_parent.L", "thigh_parent.R"):
+            rig.pose.bones[bone]["FK_limb_follow"] = 1.0
+        rig.rotation_euler = (0.0, 0.0, math.radians(70.0))
+        rig.scale = (0.6, 0.6, 0.6)
     bpy.context.view_layer.update()
     info = find_rig(rig)
     assert info.convention == "rigify" and info.rest_fix is not None
@@ -91,7 +99,7 @@ def test_generated_rig_is_baked_onto_its_fk_controls(rigify: Any) -> None:
     bones = {j: _deform(n) for j, n in enumerate(info.bone_names) if n is not None}
     bones[JOINT_INDEX["L_Hand"]], bones[JOINT_INDEX["R_Hand"]] = _deform(info.palms[0]), _deform(info.palms[1])
     worst = _check_heads(rig, bones, local, root)
-    print(f"rigify generated rig: DEF heads within {worst * 1000:.3f} mm of the motion")
+    print(f"rigify generated rig ({variant}): DEF heads within {worst * 1000:.3f} mm of the motion")
     for bone in ("upper_arm_parent.L", "thigh_parent.R"):
         assert rig.pose.bones[bone]["IK_FK"] == 1.0
     from couch_addon.blender import operators as ops
