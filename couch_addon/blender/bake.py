@@ -267,8 +267,9 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
                                                          invert=True, **kwargs)
         free = [c for c in order if c not in rigid]
         levels = _levels(deps, free)
+        feeding = [c for c in order if c in rigid and any(c in deps[f] for f in free)]
         for t in range(n if free else 0):     # the others: evaluated frame by frame
-            for c in rigid:
+            for c in feeding:
                 pose[c].matrix_basis = Matrix(basis[c][t].tolist())
             for group in levels:
                 view_layer.update()
