@@ -12,6 +12,11 @@ person.
 SMPL joint and the rig's own `Body`, measured from the bones' rest heads (armature space x the
 object's world scale), which is the body to synthesise for: the bake then only converts rotations.
 
+Other humanoid rigs (Mixamo, Unreal, Rigify, Auto-Rig Pro, generic names) are mapped by
+`core.retarget_map` and turned onto SMPL's T-pose (`_find_humanoid`); for rigs driven by controls
+(a generated Rigify rig, Auto-Rig Pro) `RigInfo.controls` / `switches` say which controls the bake
+keys and which IK/FK switches it sets to FK (see `bake.py`).
+
 The rig's rest frame. The networks need SMPL's rest pose: a T-pose standing along +Z, facing -Y,
 left on +X. A rig's armature space may be Y-up (an FBX import, the SMPL-X add-on's Unity export),
 face +Y, or be turned: `rest_frame` finds the rotation C from armature space to that canonical
