@@ -139,15 +139,19 @@ def test_full_bake_on_rigify(rigify: Any, kind: str) -> None:
     assert bpy.ops.couch.add_start() == {"FINISHED"}
     assert bpy.ops.couch.add_contacts() == {"FINISHED"}
     s.seconds, s.contact_lock = 9.0, True
+    if kind == "generated":     # the controls' curves reduced within the default bound, with Bezier keys
+        s.key_reduce, s.key_interpolation = True, "BEZIER"
     t0 = time.perf_counter()
     assert bpy.ops.couch.bake() == {"FINISHED"}
     seconds = time.perf_counter() - t0
+    kept, total = arm.animation_data.action["couch_keys"]
+    assert (kept < 0.5 * total) == (kind == "generated"), (kept, total)
     info = find_rig(arm)
     rename = _deform if kind == "generated" else (lambda n: n)
     palms = (rename(info.palms[0]), rename(info.palms[1]))
     feet = (rename(info.bone_names[JOINT_INDEX["L_Foot"]]), rename(info.bone_names[JOINT_INDEX["R_Foot"]]))
     m = _palm_pelvis_feet(s, arm, palms, feet, rename(info.bone_names[0]))
-    print(kind, f"bake {seconds:.1f} s", {k: round(v, 4) for k, v in m.items()})
+    print(kind, f"bake {seconds:.1f} s, {kept} of {total} keys", {k: round(v, 4) for k, v in m.items()})
     assert m["palm_L"] < 0.03 and m["palm_R"] < 0.03, m
     assert m["on_seat"] == 1.0 and m["pelvis_height"] < 0.08, m
     assert m["feet_speed"] < 0.02, m
