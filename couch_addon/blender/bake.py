@@ -37,6 +37,19 @@ present descendant (L_j = G_ancestor^T G_j). The pelvis keys (rotation and locat
 but not animated) and the bone's Local Location option are honoured. Bones between mapped bones
 other than the pelvis's parent must stay at rest.
 
+Rigs driven by controls (a generated Rigify rig, Auto-Rig Pro). Their mapped bones (Rigify's `ORG-`
+bones) follow FK controls through helper bones and constraints, so keys go onto the controls an
+animator keys (`controls`, per joint), with the IK/FK switches set to FK and keyed (`switches`). The
+mapped bones' pose-space targets M_j (rotation W^T G_j C B_j, heads carried down the chain from the
+pelvis) give each control's target M_j B_j^-1 R_c (R_c its rest matrix: the control moves with its
+joint's bone as at rest). A control's parent is posed by constraints from other controls, so the
+targets are met by evaluation: per frame, controls in order of dependence (a control depends on the
+keyed controls among its parents and constraint targets, recursively), each level set from its
+parents' evaluated matrices (`PoseBone.matrix`) after a depsgraph update; a control whose parent
+moves rigidly with one other control (found by posing the controls at random) needs no evaluation
+and is solved for all frames at once. Controls that depend on no other (Rigify's `torso`) get
+location keys too; the rest rotation keys only.
+
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
 `distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
@@ -52,7 +65,7 @@ from collections.abc import Callable
 import bpy
 import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
-from mathutils import Euler, Matrix, Quaternion
+from mathutils import Euler, Matrix, Quaternion, Vector
 
 from ..core.key_reduction import add_worst, channel_bound, channel_error, first_share, keep_channel
 from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
@@ -127,6 +140,154 @@ def _pelvis_keys(arm: bpy.types.Object, name: str, rot_arm: np.ndarray, pos_arm:
         loc, rot, _ = basis.decompose()
         quats[t], locs[t] = tuple(rot), tuple(loc)
     return quats, locs
+
+
+def _sources(pb: bpy.types.PoseBone, arm: bpy.types.Object) -> list[str]:
+    """The bones of `arm` that pose bone `pb`'s pose is computed from: its parent and constraint targets."""
+    out = [pb.parent.name] if pb.parent is not None else []
+    for con in pb.constraints:
+        for obj, sub in ((getattr(con, "target", None), getattr(con, "subtarget", "")),
+                         (getattr(con, "pole_target", None), getattr(con, "pole_subtarget", "")),
+                         *((tg.target, tg.subtarget) for tg in getattr(con, "targets", ()))):
+            if obj == arm and sub:
+                out.append(sub)
+    return out
+
+
+def _control_deps(arm: bpy.types.Object, controls: list[str]) -> dict[str, frozenset[str]]:
+    """Per control, the other controls its pose is computed from (through parents and same-armature
+    constraint targets, recursively)."""
+    pose = arm.pose.bones
+    keyed = set(controls)
+    memo: dict[str, frozenset[str]] = {}
+
+    def upstream(name: str) -> frozenset[str]:
+        """The controls bone `name`'s pose depends on, itself included when it is one."""
+        if name not in memo:
+            memo[name] = frozenset()      # a guard against constraint cycles
+            found = frozenset().union(*(upstream(n) for n in _sources(pose[name], arm) if n in pose))
+            memo[name] = found | ({name} if name in keyed else frozenset())
+        return memo[name]
+
+    return {c: frozenset(d for n in _sources(pose[c], arm) if n in pose for d in upstream(n)) - {c}
+            for c in controls}
+
+
+def _levels(deps: dict[str, frozenset[str]], among: list[str]) -> list[list[str]]:
+    """`among` grouped by dependence on each other: level k depends only on levels below k."""
+    level: dict[str, int] = {}
+    inside = set(among)
+
+    def rank(c: str) -> int:
+        if c not in level:
+            level[c] = 0
+            level[c] = 1 + max((rank(d) for d in deps[c] & inside), default=-1)
+        return level[c]
+
+    for c in among:
+        rank(c)
+    return [[c for c in among if level[c] == k] for k in range(max(level.values(), default=-1) + 1)]
+
+
+def _rigid_parents(arm: bpy.types.Object, deps: dict[str, frozenset[str]], order: list[str]
+                   ) -> dict[str, tuple[str | None, np.ndarray | None]]:
+    """The controls whose parent's pose is a fixed transform X of one other control u's (or fixed):
+    c -> (u, X) with parent pose = pose(u) X (u None: X is the parent's pose; X None: no parent).
+    Found by posing every control at random twice and comparing with the current pose."""
+    pose = arm.pose.bones
+    view_layer = bpy.context.view_layer
+    rank = {c: k for k, c in enumerate(order)}
+    nearest = {c: max(deps[c], key=rank.__getitem__) if deps[c] else None for c in order}
+
+    def offsets() -> dict[str, np.ndarray | None]:
+        view_layer.update()
+        out: dict[str, np.ndarray | None] = {}
+        for c in order:
+            parent, u = pose[c].parent, nearest[c]
+            if parent is None:
+                out[c] = None
+                continue
+            p = np.array(parent.matrix)
+            out[c] = p if u is None else np.linalg.inv(np.array(pose[u].matrix)) @ p
+        return out
+
+    saved = {c: pose[c].matrix_basis.copy() for c in order}
+    base = offsets()
+    rigid = set(order)
+    rng = np.random.default_rng(0)
+    try:
+        for _ in range(2):
+            for c in order:
+                axis = Vector(rng.normal(size=3)).normalized()
+                pose[c].matrix_basis = Matrix.Rotation(float(rng.uniform(0.3, 0.8)), 4, axis)
+            trial = offsets()
+            rigid = {c for c in rigid if base[c] is None or np.allclose(trial[c], base[c], atol=1e-5)}
+    finally:
+        for c, m in saved.items():
+            pose[c].matrix_basis = m
+        view_layer.update()
+    return {c: (nearest[c], base[c]) for c in order if c in rigid}
+
+
+def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]]
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
+    """Each control's basis rotation (T, 4) and, for the controls nothing keyed moves, location (T, 3)
+    that put it on its pose-space target (T, 4, 4). Controls whose parent moves rigidly with one other
+    control (most FK chains) are solved for every frame at once from that control's target; the others
+    (parents blended by constraints, e.g. Rigify's neck and head) frame by frame, in order of
+    dependence, from their parents' evaluated matrices. The armature's action is unassigned meanwhile,
+    so it cannot override the pose being solved."""
+    pose = arm.pose.bones
+    for bone, prop, value in switches:
+        pose[bone][prop] = value
+    ad = arm.animation_data
+    saved = (ad.action, ad.action_slot) if ad is not None else (None, None)
+    if ad is not None and ad.action is not None:
+        ad.action = None
+    controls = list(targets)
+    deps = _control_deps(arm, controls)
+    order = [c for group in _levels(deps, controls) for c in group]
+    n = len(targets[controls[0]])
+    basis = {c: np.empty((n, 4, 4)) for c in controls}
+    roots = {c for c in controls if not deps[c]}
+    view_layer = bpy.context.view_layer
+    try:
+        rigid = _rigid_parents(arm, deps, order)
+        for c in order:                       # rigid parents: every frame from the targets
+            if c not in rigid:
+                continue
+            u, x = rigid[c]
+            bone = arm.data.bones[c]
+            kwargs: dict[str, Matrix] = {}
+            for t in range(n):
+                if x is not None:
+                    parent = x if u is None else targets[u][t] @ x
+                    kwargs = {"parent_matrix": Matrix(parent.tolist()), "parent_matrix_local": bone.parent.matrix_local}
+                basis[c][t] = bone.convert_local_to_pose(Matrix(targets[c][t].tolist()), bone.matrix_local,
+                                                         invert=True, **kwargs)
+        free = [c for c in order if c not in rigid]
+        levels = _levels(deps, free)
+        feeding = [c for c in order if c in rigid and any(c in deps[f] for f in free)]
+        for t in range(n if free else 0):     # the others: evaluated frame by frame
+            for c in feeding:
+                pose[c].matrix_basis = Matrix(basis[c][t].tolist())
+            for group in levels:
+                view_layer.update()
+                for c in group:
+                    pose[c].matrix = Matrix(targets[c][t].tolist())
+                    if c not in roots:
+                        pose[c].location = (0.0, 0.0, 0.0)
+                    basis[c][t] = np.array(pose[c].matrix_basis)
+    finally:
+        if ad is not None and saved[0] is not None:
+            ad.action = saved[0]
+            if saved[1] is not None:
+                ad.action_slot = saved[1]
+    out: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
+    for c in controls:
+        out[c] = (matrix_to_quat(basis[c][:, :3, :3] / np.linalg.norm(basis[c][:, :3, :3], axis=1, keepdims=True)),
+                  basis[c][:, :3, 3].copy() if c in roots else None)
+    return out
 
 
 def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolation: str) -> None:
@@ -211,7 +372,9 @@ def edit_curves(action: bpy.types.Action, interpolation: str = "LINEAR", angle_t
 def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarray, frame_start: int = 1,
                 name: str = "COUCH_bake", bone_names: list[str | None] | None = None,
                 info: str = "", rest_fix: np.ndarray | None = None, interpolation: str = "LINEAR",
-                angle_tolerance: float = 0.0, distance_tolerance: float = 0.0) -> bpy.types.Action:
+                angle_tolerance: float = 0.0, distance_tolerance: float = 0.0,
+                controls: list[str | None] | tuple[str | None, ...] = (),
+                switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = ()) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -220,14 +383,16 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     the motion puts them. `rest_fix` ((24, 3, 3), `find_rig(arm).rest_fix` for non-SMPL humanoids)
     turns each rest bone onto SMPL's T-pose first: the world rotation keyed is G_j K_j (see `rig`).
     `interpolation` and the tolerances (radians, metres; 0: a key on every frame) as in `edit_curves`;
-    the action's ``couch_keys`` holds (keys kept, keys of the full bake)."""
+    the action's ``couch_keys`` holds (keys kept, keys of the full bake). `controls` (the FK control per
+    joint, `find_rig(arm).controls`) and `switches` ((bone, property, FK value)): key those controls
+    instead of the mapped bones, with the switches keyed to FK (see the module docstring)."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
     n_joints = local.shape[1]
     if bone_names is None:
         rig = find_rig(arm)
-        bone_names, rest_fix = rig.bone_names, rig.rest_fix
+        bone_names, rest_fix, controls, switches = rig.bone_names, rig.rest_fix, rig.controls, rig.switches
     names: list[str | None] = list(bone_names)
     names = (names + [None] * n_joints)[:n_joints]
     missing = [n for n in names if n is not None and n not in arm.data.bones]
@@ -258,6 +423,25 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     pelvis_rot = np.einsum("ji,tjk,kl->til", w_rot, glob[:, 0], c @ rest_rot[0])
     quats[:, 0], root_loc = _pelvis_keys(arm, names[0], pelvis_rot, root_arm)
     quats = _continuous(quats)
+    channels: list[tuple[str, np.ndarray, np.ndarray | None]] = [
+        (names[j], quats[:, k], root_loc if j == 0 else None) for k, j in enumerate(present)]
+    if any(controls):
+        rest = np.array([np.array(arm.data.bones[names[j]].matrix_local) for j in present])
+        pose_rot = np.einsum("ji,tnjk,nkl->tnil", w_rot, glob[:, present], d)   # W^T G_j C B_j
+        m = np.zeros((t, len(present), 4, 4))
+        m[..., :3, :3], m[..., 3, 3] = pose_rot, 1.0
+        m[:, 0, :3, 3] = root_arm
+        slot_of = {j: k for k, j in enumerate(present)}
+        for k, j in enumerate(present[1:], 1):      # heads carried down the chain, as the rest pose has them
+            a = slot_of[_present_ancestor(names, j)]
+            m[:, k, :3, 3] = (m[:, a] @ np.linalg.inv(rest[a]) @ rest[k][:, 3])[:, :3]
+        targets = {}
+        for k, j in enumerate(present):
+            c = controls[j] if j < len(controls) else None
+            if c and c in arm.pose.bones:
+                targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
+        solved = _solve_controls(arm, targets, list(switches))
+        channels = [(c, _continuous(q), loc) for c, (q, loc) in solved.items()]
 
     action = bpy.data.actions.new(name)
     action[BAKE_PROPERTY] = True
@@ -287,11 +471,14 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                                      channel_error(prop, w_scale), first_share(prop))
         counts[1] += t * values.shape[1]
 
-    for k, j in enumerate(present):
-        n = names[j]
-        path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, quats[:, k])
+    for n, q, loc in channels:
+        path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, q)
         key(f'pose.bones["{n}"].{path}', values, n)
-    key(f'pose.bones["{names[0]}"].location', root_loc, names[0])
+        if loc is not None:
+            key(f'pose.bones["{n}"].location', loc, n)
+    for bone, prop, value in switches if any(controls) else ():
+        fc = bag.fcurves.new(f'pose.bones["{bone}"]["{prop}"]', index=0, group_name=bone)
+        _write_keys(fc, frames[:1], np.array([value]), "CONSTANT")
     action["couch_keys"] = counts
     scene = bpy.context.scene
     scene.frame_end = max(scene.frame_end, frame_start + t - 1)
