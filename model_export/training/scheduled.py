@@ -10,8 +10,17 @@ the network's own J, and C is rebuilt the way the rollout builds it: key 0 is th
 palm relative to the contact (its drift included), the later keys the recorded plan with that drift
 fading out over the second. A palm term on the frames that reach for or hold a contact, windows
 with contacts drawn more often, C kept out of input dropout and a teacher-forced batch in every
-step (to keep the motion's diversity) make the rest. Grounding as the rollout does it: while the
-recorded feet are on the floor, the network's lower foot is put on it.
+step (to keep the motion's diversity) make the rest. Grounding as the rollout does it: standing,
+the network's lower foot is put on the floor, handed over to the seat by the sit phase.
+
+Shifted contacts (`--contact-shift`, issue 11): even over rollouts, the recorded contact can be
+guessed from the chair and the motion so far, and PoseNet kept ignoring C's positions (control
+response 0.02). Each window's contacts therefore move by a random offset (up to 12 cm per axis in
+the root frame, 3 windows in 4), C is the plan of a palm that ends on the moved contact, and the
+palm target moves with it by the hand's phase: the contact is now only in C. A pelvis-height term
+in metres (`--pelvis-weight`) keeps the body on the seat: in the mean MSE a 6 cm hover cost
+almost nothing beside the palm term, and after the shifted-contact training the seated pelvis
+hovered 6.5 cm above the goal.
 
 `--base` is a run folder (``posenet.final.pt`` + ``*.norm.npz``) or an exported model file; the
 export in OUT/couch_models.npz takes ControlNet and ContactNet from `--others` (a run folder or a
@@ -40,7 +49,8 @@ WRISTS = (JOINT_INDEX["L_Wrist"], JOINT_INDEX["R_Wrist"])
 FEET = (JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"])
 KEYS = len(F.CONTROL_OFFSETS)
 PALM_SCALE = 0.05          # m: a palm error of 5 cm costs as much as one unit of normalised MSE
-FLOOR_FEET = 0.10          # m: recorded lower foot below this = standing or walking (grounded)
+PHI_OUT = F.POSENET_OUTPUT.slice("Phi").start                      # the next frame's phase
+SIT_LABEL = F.POSENET_INPUT.slice("T").start + F.PIVOT * F.T_KEY + 6   # its action "sit" soft label
 # Columns of the aux rows: the dataset's palm offsets 0:6, contacts in the root frame 6:12, active
 # hands 12:14; `fine_tune` appends reach-or-hold flags 14:16 and the recorded hand phases 16:18.
 AUX_ACTIVE, AUX_REACH, AUX_PHASE = slice(12, 14), slice(14, 16), slice(16, 18)
@@ -88,18 +98,19 @@ class RolloutLoss:
     plus the palm term on contact frames."""
 
     def __init__(self, norm: dict[str, np.ndarray], steps: int, palm_weight: float,
-                 contact_shift: float = 0.0, shift_probability: float = 0.75) -> None:
+                 contact_shift: float = 0.0, shift_probability: float = 0.75, pelvis_weight: float = 0.0) -> None:
         t = {k: torch.from_numpy(norm[f"posenet/{k}"]) for k in ("x_mean", "x_std", "y_mean", "y_std")}
         self.xm, self.xs, self.ym, self.ys = t["x_mean"], t["x_std"], t["y_mean"], t["y_std"]
         self.steps, self.palm_weight = steps, palm_weight
         self.contact_shift, self.shift_probability = contact_shift, shift_probability
+        self.pelvis_weight = pelvis_weight
 
     def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
                  starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         b = len(starts)
         draw = self.window_draw(b, gen)
         x = xn[starts].clone()
-        mse_sum = palm_sum = torch.zeros(())
+        mse_sum = palm_sum = pelvis_sum = torch.zeros(())
         palm_err = []
         for k in range(self.steps):
             idx = starts + k
@@ -113,19 +124,27 @@ class RolloutLoss:
             d = (palms(j_pred, a[:, :6]) - target).norm(dim=-1)                 # (B, 2)
             palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * reach).sum() / reach.sum().clamp(min=1.0)
             palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
+            # The pelvis height in metres: in the mean MSE over 321 outputs a seated pelvis 6 cm above
+            # the seat costs almost nothing beside the palm term, and the body learned to hover.
+            pelvis_sum = pelvis_sum + (((j_pred[:, 2] - j_rec[:, 2]) / PALM_SCALE) ** 2).mean()
             if k + 1 == self.steps:
                 break
-            # Grounding (rollout.apply_output): while standing, the lower foot on the floor.
+            # Grounding as rollout.apply_output does it: standing, the lower foot on the floor; sitting,
+            # handed over to the seat by the sit phase (none once seated, where the body is its own).
             jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
             low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
-            shift = torch.where(low_rec < FLOOR_FEET, low_rec - jj[:, list(FEET), 2].min(1).values.detach(), 0.0)
+            phase = (yn[idx, PHI_OUT] * self.ys[PHI_OUT] + self.ym[PHI_OUT]).clamp(0, 1)
+            sitting = (xn[idx + 1, SIT_LABEL] * self.xs[SIT_LABEL] + self.xm[SIT_LABEL]) > 0.5
+            weight = torch.where(sitting, 1.0 - phase, 1.0)
+            shift = (low_rec - jj[:, list(FEET), 2].min(1).values.detach()) * weight
             j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
             x = xn[idx + 1].clone()
             x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
             c = self.next_control(xn[idx + 1, C_IN] * self.xs[C_IN] + self.xm[C_IN], j_fed, j_rec, a, draw)
             x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
-        loss = (mse_sum + self.palm_weight * palm_sum) / self.steps
-        return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err))}
+        loss = (mse_sum + self.palm_weight * palm_sum + self.pelvis_weight * pelvis_sum) / self.steps
+        return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err)),
+                      "pelvis_cm": 100 * PALM_SCALE * float(np.sqrt(pelvis_sum.item() / self.steps))}
 
     def window_draw(self, b: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
         """Per-window randomness: a gain on the hands' phases (ControlNet's run lower than the
@@ -189,9 +208,8 @@ def contact_windows(aux: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarr
 def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = None, steps: int = 45,
               windows: int = 6000, sequences: int = 450, lr: float = 2e-4, batch: int = 32,
               palm_weight: float = 0.5, contact_oversample: float = 3.0, teacher_weight: float = 0.5,
-              contact_shift: float = 0.12, seed: int = 0, tiny: bool = False, control: str = "couch",
-              features: Path | None = None,
-              log=print) -> Path:
+              contact_shift: float = 0.12, pelvis_weight: float = 1.0, seed: int = 0, tiny: bool = False,
+              control: str = "couch", features: Path | None = None, log=print) -> Path:
     """Fine-tune BASE's PoseNet on `windows` rollout windows; export OUT/couch_models.npz."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -230,16 +248,16 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     model = base_models["posenet"]
     keep_control_out_of_dropout(model)
     if control == "baseline":
-        loss_fn = BaselineRolloutLoss(norm, steps, palm_weight, contact_shift)
+        loss_fn = BaselineRolloutLoss(norm, steps, palm_weight, contact_shift, pelvis_weight=pelvis_weight)
     else:
-        loss_fn = RolloutLoss(norm, steps, palm_weight, contact_shift)
+        loss_fn = RolloutLoss(norm, steps, palm_weight, contact_shift, pelvis_weight=pelvis_weight)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     rng = np.random.default_rng(seed)
     n_batches = max(1, windows // batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, n_batches)
     log(f"{len(starts)} windows of {steps} frames ({has_contact.mean():.0%} with a contact), "
         f"{n_batches} batches of {batch}")
-    history: dict[str, list[float]] = {"loss": [], "mse": [], "palm_cm": [], "teacher": []}
+    history: dict[str, list[float]] = {"loss": [], "mse": [], "palm_cm": [], "pelvis_cm": [], "teacher": []}
     first = 0
     checkpoint = out / "posenet.rollout.pt"
     if checkpoint.exists():                      # resume where a stopped run left off
@@ -264,12 +282,13 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
         opt.step()
         sched.step()
         for k, v in (("loss", float(loss.detach())), ("mse", parts["mse"]), ("palm_cm", parts["palm_cm"]),
-                     ("teacher", float(teacher.detach()))):
+                     ("pelvis_cm", parts["pelvis_cm"]), ("teacher", float(teacher.detach()))):
             history[k].append(v)
         if (step + 1) % 25 == 0 or step + 1 == n_batches:
             recent = {k: float(np.mean(v[-25:])) for k, v in history.items()}
             log(f"batch {step + 1}/{n_batches}: rollout {recent['loss']:.4f} (mse {recent['mse']:.4f}, palm "
-                f"{recent['palm_cm']:.2f} cm on contact frames), teacher {recent['teacher']:.4f}, "
+                f"{recent['palm_cm']:.2f} cm on contact frames, pelvis height {recent['pelvis_cm']:.2f} cm RMS), "
+                f"teacher {recent['teacher']:.4f}, "
                 f"{time.time() - t0:.0f} s")
             tmp = checkpoint.with_suffix(".tmp")
             torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -283,7 +302,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
                 **{k: v for k, v in norm.items() if k.startswith("posenet/")}}
     summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
                "sequences": sequences, "palm_weight": palm_weight, "teacher_weight": teacher_weight,
-               "contact_shift": contact_shift,
+               "contact_shift": contact_shift, "pelvis_weight": pelvis_weight,
                "seconds": round(time.time() - t0, 1), "control": control,
                "last_rollout_loss": float(np.mean(history["loss"][-25:])),
                "last_palm_cm": float(np.mean(history["palm_cm"][-25:]))}
@@ -328,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--palm-weight", type=float, default=0.5)
     ap.add_argument("--contact-shift", type=float, default=0.12,
                     help="move each window's contacts up to this many metres per axis, the palm target with them")
+    ap.add_argument("--pelvis-weight", type=float, default=1.0,
+                    help="weight of the pelvis-height term (in metres, scaled as the palm's)")
     ap.add_argument("--control", choices=("couch", "baseline"), default="couch")
     ap.add_argument("--features", default=None, help="a stride-1 features.npz to reuse (model_export.training.dataset)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
@@ -338,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     path = fine_tune(Path(args.capture), Path(args.base), Path(args.out),
                      others=Path(args.others) if args.others else None, steps=args.steps, windows=args.windows,
                      sequences=args.sequences, lr=args.lr, batch=args.batch, palm_weight=args.palm_weight,
-                     contact_shift=args.contact_shift,
+                     contact_shift=args.contact_shift, pelvis_weight=args.pelvis_weight,
                      tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None)
     print(f"exported {path}")
     return 0

@@ -156,9 +156,6 @@ def test_seated_styles_change_only_the_seated_pose(models, chair_scene) -> None:
         synthesize(models, body, scene, start, yaw, seconds=1.0, style="handstand")
 
 
-@pytest.mark.xfail(strict=True, reason="issue 11 target not met by the shipped weights: the raw palm moves "
-                   "1.7 cm for a 10 cm shift here (evaluate: control_response 0.02); strict, so it fails "
-                   "loudly once a model meets it")
 def test_the_raw_palm_follows_its_contact(models, chair_scene) -> None:
     """The paper's central claim, on the raw networks (no lock): moving a contact 10 cm along the
     seat moves the palm's closest approach with it (at least 7 cm), and the palm gets near it."""

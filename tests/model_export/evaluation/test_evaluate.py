@@ -231,6 +231,49 @@ def test_rollout_training_shifts_the_contact_the_plan_and_the_palm_target_togeth
     assert torch.allclose(line[:, :, 0][on], (p_rec - contact)[on], atol=1e-9)
 
 
+def test_rollout_loss_scores_the_recording_by_the_shift_only() -> None:
+    """A network that plays the recording back exactly has no MSE and no pelvis-height error; its
+    palm misses by nothing with the contacts in place, and by the palm's shift (delta times the
+    phase) when they move: following the recording is no longer the best answer."""
+    import torch
+
+    from model_export.training.scheduled import RolloutLoss, window_starts
+
+    seq = next(generate(i, 3) for i in range(40) if generate(i, 3)["contact_mask"].all())
+    arr = sequence_features(seq, stride=1)
+    x = torch.from_numpy(arr["posenet_x"].astype(np.float64))
+    y = torch.from_numpy(arr["posenet_y"].astype(np.float64))
+    c = arr["posenet_x"][:, F.POSENET_INPUT.slice("C")]
+    phi = np.clip(c[:, 42:].reshape(len(c), 2, 7)[:, :, 0], 0, 1)
+    aux = torch.from_numpy(np.concatenate([arr["posenet_aux"], phi > 0.02, phi], 1).astype(np.float64))
+    norm = {f"posenet/{k}": np.zeros(n) if "mean" in k else np.ones(n) for k, n in
+            (("x_mean", F.POSENET_INPUT.size), ("x_std", F.POSENET_INPUT.size),
+             ("y_mean", F.POSENET_OUTPUT.size), ("y_std", F.POSENET_OUTPUT.size))}
+    steps = 20
+    starts = window_starts(x.numpy(), y.numpy(), steps + 1)
+    held = np.flatnonzero(phi[starts + 10].max(1) > 0.99)
+    chosen = torch.from_numpy(starts[held[:4]])
+
+    class Playback(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.k = 0
+
+        def forward(self, _x: torch.Tensor) -> torch.Tensor:
+            out = y[chosen + self.k]
+            self.k += 1
+            return out
+
+    for shift in (0.0, 0.1):
+        loss = RolloutLoss(norm, steps, 1.0, contact_shift=shift, shift_probability=1.0, pelvis_weight=1.0)
+        _, parts = loss(Playback(), x, y, aux, chosen, torch.Generator().manual_seed(0))
+        assert parts["mse"] == 0.0 and parts["pelvis_cm"] == 0.0
+        if shift == 0.0:
+            assert parts["palm_cm"] < 1e-6
+        else:
+            assert 1.0 < parts["palm_cm"] < 100 * shift * np.sqrt(3)
+
+
 def test_rollout_training_drops_inputs_but_never_c() -> None:
     """While training, the experts' input dropout drops J and the trajectory but never C; in eval
     mode nothing is dropped."""
