@@ -204,10 +204,9 @@ class CouchSettings(bpy.types.PropertyGroup):
         description="Keep only the keys needed to stay within the tolerances below of the full bake (easier to "
                     "edit); off: a key on every frame")
     key_angle_tolerance: FloatProperty(
-        name="Rotation tolerance", default=0.0008726646259971648, min=0.0, max=0.17453292519943295,
+        name="Rotation tolerance", default=0.0017453292519943296, min=0.0, max=0.17453292519943295,
         subtype="ANGLE", precision=2, step=1,
-        description="With Reduce keys: how far any bone's rotation may move from the full bake, at any frame "
-                    "(errors add up along a chain: at 0.1 deg the seated feet of a Rigify leg slid 2.3 cm/s)")
+        description="With Reduce keys: how far any bone's rotation may move from the full bake, at any frame")
     key_distance_tolerance: FloatProperty(
         name="Distance tolerance", default=0.001, min=0.0, max=0.1, unit="LENGTH", subtype="DISTANCE",
         precision=4, description="With Reduce keys: how far the pelvis may move from the full bake, at any frame")
