@@ -203,6 +203,26 @@ def read_contacts(s: Any, est: ChairEstimate, field: MeshField) -> np.ndarray:
     return out
 
 
+def _picked_armature(s: Any, missing: str) -> bpy.types.Object:
+    """The chosen armature, or a UserError saying `missing` when none is picked (or it was deleted)."""
+    arm = _alive(s.armature)
+    if arm is None:
+        raise UserError(missing)
+    return arm
+
+
+def _edited_bone_map(s: Any, arm: bpy.types.Object) -> dict[str, str] | None:
+    """The panel's bone mapping list, when it was filled for this armature (else None: map by names)."""
+    if s.bone_map_rig == arm.name and len(s.bone_map):
+        return {it.joint: it.bone for it in s.bone_map}
+    return None
+
+
+def _shown_objects(s: Any) -> list[bpy.types.Object]:
+    """What a preview shows: the chair's meshes and the armature, those that still exist."""
+    return [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
+
+
 def read_armature(s: Any) -> tuple[bpy.types.Object | None, Any]:
     """The chosen armature and its `RigInfo` (None, None: Bake makes the add-on's body). Raises UserError."""
     from .rig import RigError, find_rig
@@ -210,9 +230,8 @@ def read_armature(s: Any) -> tuple[bpy.types.Object | None, Any]:
     arm = _alive(s.armature)
     if arm is None:
         return None, None
-    mapping = {it.joint: it.bone for it in s.bone_map} if s.bone_map_rig == arm.name and len(s.bone_map) else None
     try:
-        return arm, find_rig(arm, mapping)
+        return arm, find_rig(arm, _edited_bone_map(s, arm))
     except RigError as e:
         raise UserError(str(e)) from e
 
@@ -854,7 +873,7 @@ class COUCH_OT_render_preview(_Operator):
         from .preview import render_preview
 
         s = settings(context)
-        objects = [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
+        objects = _shown_objects(s)
         if not objects:
             raise UserError("Nothing to render: pick a chair (COUCH > Chair) and bake or pick an armature.")
         if not s.preview_path.strip():
@@ -883,7 +902,7 @@ class COUCH_OT_playblast(_Operator):
 
         s = settings(context)
         scene = context.scene
-        objects = [o for o in (*_chair_objects(chair_owner(s)), _alive(s.armature)) if o is not None]
+        objects = _shown_objects(s)
         if not objects:
             raise UserError(rpt_("Nothing to play: pick a chair (COUCH > Chair) and bake or pick an armature."))
         if not s.playblast_path.strip():
@@ -917,9 +936,7 @@ class COUCH_OT_auto_map(_Operator):
         from .rig import bone_mapping
 
         s = settings(context)
-        arm = _alive(s.armature)
-        if arm is None:
-            raise UserError("No armature to map: pick the armature in COUCH > Body.")
+        arm = _picked_armature(s, "No armature to map: pick the armature in COUCH > Body.")
         mapping = bone_mapping(arm)
         _fill_bone_map(s, arm, mapping)
         unmapped = [JOINT_ROLES[j] for j, b in mapping.items() if not b]
@@ -954,13 +971,8 @@ class COUCH_OT_save_bone_map_preset(_Operator):
         from .rig import bone_mapping
 
         s = settings(context)
-        arm = _alive(s.armature)
-        if arm is None:
-            raise UserError(rpt_("No armature: pick the armature whose bone mapping to save in COUCH > Body."))
-        if s.bone_map_rig == arm.name and len(s.bone_map):
-            mapping = {it.joint: it.bone for it in s.bone_map}
-        else:
-            mapping = bone_mapping(arm)
+        arm = _picked_armature(s, rpt_("No armature: pick the armature whose bone mapping to save in COUCH > Body."))
+        mapping = _edited_bone_map(s, arm) or bone_mapping(arm)
         name = self.name or s.bone_map_preset or arm.name
         try:
             path = save_preset(name, mapping)
@@ -986,9 +998,7 @@ class COUCH_OT_load_bone_map_preset(_Operator):
         from .rig import bone_mapping
 
         s = settings(context)
-        arm = _alive(s.armature)
-        if arm is None:
-            raise UserError(rpt_("No armature: pick the armature to map in COUCH > Body."))
+        arm = _picked_armature(s, rpt_("No armature: pick the armature to map in COUCH > Body."))
         try:
             preset = load_preset(self.name or s.bone_map_preset)
         except PresetError as e:
@@ -1017,9 +1027,7 @@ class COUCH_OT_use_take(_Operator):
         from .bake import takes_for, use_take
 
         s = settings(context)
-        arm = _alive(s.armature)
-        if arm is None:
-            raise UserError("No armature: pick the armature whose takes to switch in COUCH > Body.")
+        arm = _picked_armature(s, "No armature: pick the armature whose takes to switch in COUCH > Body.")
         takes = takes_for(arm)
         action = bpy.data.actions.get(self.action)
         if action is None or action not in takes:

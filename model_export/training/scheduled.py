@@ -140,7 +140,7 @@ class RolloutLoss:
             j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
             x = xn[idx + 1].clone()
             x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
-            c = self.next_control(xn[idx + 1, C_IN] * self.xs[C_IN] + self.xm[C_IN], j_fed, j_rec, a, draw)
+            c = self.next_control(xn[idx + 1, C_IN] * self.xs[C_IN] + self.xm[C_IN], j_fed, target, a, draw)
             x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
         loss = (mse_sum + self.palm_weight * palm_sum + self.pelvis_weight * pelvis_sum) / self.steps
         return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err)),
@@ -160,18 +160,17 @@ class RolloutLoss:
         recorded phase (0 before the reach, 1 on the contact), for hands with a contact."""
         return draw["delta"] * (a[:, AUX_PHASE] * a[:, AUX_ACTIVE])[..., None]
 
-    def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, j_rec: torch.Tensor, a: torch.Tensor,
+    def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, palm_target: torch.Tensor, a: torch.Tensor,
                      draw: dict[str, torch.Tensor]) -> torch.Tensor:
-        """C of the next frame for the shifted contacts, rebuilt from the network's own palm (see
-        `rebuilt_control`): the recorded plan's keys lose delta * (1 - phi), the plan of a palm
-        that ends delta further."""
+        """C of the next frame for the shifted contacts, rebuilt from the network's own palm and the
+        palm's (shifted) target (see `rebuilt_control`): the recorded plan's keys lose
+        delta * (1 - phi), the plan of a palm that ends delta further."""
         b = len(c_rec)
         phi = c_rec[:, 42:].reshape(b, 2, KEYS).clamp(0, 1)
         on = a[:, AUX_ACTIVE]
         c_shift = c_rec.clone()
         plan_shift = draw["delta"][:, :, None, :] * (1 - phi)[..., None] * on[:, :, None, None]
         c_shift[:, :42] = c_rec[:, :42] - plan_shift.reshape(b, 42)
-        palm_target = palms(j_rec, a[:, :6]) + self.palm_shift(a, draw)
         c = rebuilt_control(c_shift, palms(j_fed, a[:, :6]), palm_target, on)
         c[:, 42:] = (c[:, 42:].reshape(b, 2, KEYS) * draw["gain"]).reshape(b, 14)
         return c
@@ -322,7 +321,7 @@ class BaselineRolloutLoss(RolloutLoss):
     def window_draw(self, b: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
         return {"delta": self.contact_delta(b, gen)}           # its C has no phases to scale
 
-    def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, j_rec: torch.Tensor, a: torch.Tensor,
+    def next_control(self, c_rec: torch.Tensor, j_fed: torch.Tensor, palm_target: torch.Tensor, a: torch.Tensor,
                      draw: dict[str, torch.Tensor]) -> torch.Tensor:
         b, on = len(c_rec), a[:, AUX_ACTIVE]
         contact = a[:, 6:12].reshape(b, 2, 3) + draw["delta"] * on[..., None]

@@ -220,13 +220,13 @@ def test_rollout_training_shifts_the_contact_the_plan_and_the_palm_target_togeth
     # A palm exactly on the shifted path: j with the wrists moved by the palm's shift.
     jj = j.clone().reshape(n, F.NUM_JOINTS, 12)
     jj[:, [JOINT_INDEX["L_Wrist"], JOINT_INDEX["R_Wrist"]], :3] += shift
-    c_new = loss.next_control(c, jj.reshape(n, -1), j, aux, draw)
+    c_new = loss.next_control(c, jj.reshape(n, -1), p_rec + shift, aux, draw)
     dk = (c_new - c)[:, :42].reshape(n, 2, 7, 3).numpy()
     want = -(delta.numpy()[:, :, None, :] * (1 - phi)[..., None])
     np.testing.assert_allclose(dk[on.numpy()], want[on.numpy()], atol=1e-9)
     assert np.all(dk[~on.numpy()] == 0.0)
     base = BaselineRolloutLoss(norm, 4, 1.0, contact_shift=0.1)
-    line = base.next_control(c, j, j, aux, {"delta": delta})[:, :42].reshape(n, 2, 7, 3)
+    line = base.next_control(c, j, p_rec, aux, {"delta": delta})[:, :42].reshape(n, 2, 7, 3)
     contact = aux[:, 6:12].reshape(n, 2, 3) + delta
     assert torch.allclose(line[:, :, 0][on], (p_rec - contact)[on], atol=1e-9)
 
