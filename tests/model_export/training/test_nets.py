@@ -420,9 +420,10 @@ def test_fit_under_torchrun_ddp(tmp_path: Path) -> None:
     (out := tmp_path / "out").mkdir()
     (res := tmp_path / "res").mkdir()
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                    str(script), str(out), str(res)], cwd=ROOT, env=env, check=True, timeout=120,
-                   capture_output=True)
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                          str(script), str(out), str(res)], cwd=ROOT, env=env, timeout=120, capture_output=True,
+                         text=True)
+    assert run.returncode == 0, run.stderr[-4000:]      # torchrun's own error, not only its exit status
     r0, r1 = (json.loads((res / f"rank{r}.json").read_text()) for r in (0, 1))
     assert r0 == r1                                    # same weights and the same (all-reduced) losses
     assert sorted(p.name for p in out.iterdir()) == ["ddp.best.pt", "ddp.ckpt.pt"]   # rank 0 only, no clashes
