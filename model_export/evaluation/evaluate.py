@@ -21,7 +21,9 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
   chosen the same way (closest to the shifted contact), projected on the shift, over the shift's
   length. A hand that ignores its contact scores 0, one that follows it 1;
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
-  distance from each sample to the closest ground-truth contact pair of that seat.
+  distance from each sample to the closest ground-truth contact pair of that seat;
+- lock-added lean: per clip, the most trunk lean (pelvis->neck from vertical) the contact lock adds
+  to the raw motion on the frames it acts on; the largest and the mean over clips.
 Writes report.md, metrics.json, ap_curve.png into --out.
 """
 
@@ -142,11 +144,22 @@ def run_model(models: Models, test: list[dict[str, Any]], fields: dict[str, Mesh
             w = contact_weights(j, out["hand_phase"], sc["contacts"], sit_phase(out))
             _, lj = lock_contacts(out["local_rot"], j[:, 0], body, sc["contacts"], w, out["labels"][:, 3:5] > 0.5)
             locked.append(metrics.contact_distances(lj, sc["contacts"]) * 100)
+            rows[-1]["lock_lean"] = lock_added_lean(j, lj, w)
             rows[-1]["quality_locked"] = motion_report.scene_quality(lj, body, chair, out["events"])
         if (k + 1) % 10 == 0:
             print(f"  {label}: {k + 1}/{len(test)} sequences, {(k + 1) * frames / (time.time() - t0):.0f} frames/s",
                   flush=True)
     return {"rows": rows, "locked": np.array(locked), "jv": jv}
+
+
+def lock_added_lean(raw: np.ndarray, locked: np.ndarray, weights: np.ndarray) -> float:
+    """The most trunk lean (deg) the contact lock adds to the raw motion on the frames it acts on
+    (either hand's lock weight > 0): 0 where the raw palms are already on their contacts."""
+    acting = np.asarray(weights).reshape(len(raw), -1).max(1) > 0
+    if not acting.any():
+        return 0.0
+    added = metrics.trunk_lean_deg(locked) - metrics.trunk_lean_deg(raw)
+    return float(max(0.0, added[acting].max()))
 
 
 CONTROL_SHIFT = 0.10  # m
@@ -307,6 +320,8 @@ def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: 
         "penetration_cm": _mean(ours["rows"], "penetration"), "gt_penetration_cm": _mean(gt["rows"], "penetration"),
         "foot_skate_cms": _mean(ours["rows"], "skate"), "gt_foot_skate_cms": _mean(gt["rows"], "skate"),
         "gt_sequences": len(seqs),
+        "lock_added_lean_deg_max": max((r.get("lock_lean", 0.0) for r in ours["rows"]), default=0.0),
+        "lock_added_lean_deg_mean": _mean(ours["rows"], "lock_lean"),
     }
     curves = {"ours (raw)": np.concatenate([r["contact"] for r in ours["rows"]]),
               "ours + contact lock": ours["locked"].reshape(-1)}
@@ -358,6 +373,9 @@ def report_md(m: dict[str, Any]) -> str:
     else:
         lines += ["", "No baseline model file: train it with "
                   "`python -m model_export.training.train posenet --control baseline`."]
+    if "lock_added_lean_deg_max" in m:
+        lines += ["", f"Trunk lean the contact lock adds to reach: at most {m['lock_added_lean_deg_max']:.1f} deg "
+                  f"(mean over clips {m['lock_added_lean_deg_mean']:.1f} deg)."]
     lines += [
         "", "![AP against the threshold](ap_curve.png)", "",
         "## Control response", "",

@@ -21,6 +21,14 @@ move with them as far as the hand is on its way (its phase): palm + delta * phi.
 stay consistent (h~ and h+ both lose delta * (1 - phi)), and the plan can only end on the contact
 by reading where the contact is. Without it the plan follows a 10 cm shift of the contact by
 0.3-0.6 of the shift (the palm's own history predicts the rest).
+
+A palm off its contact (`palm_noise` > 0, training only): in the recording the palm is always where
+the plan put it, but at run time PoseNet lags, and a palm held 7 cm off a moved contact made the
+LSTM plan a release instead of the last 7 cm (closed loop, hold-position response 0.58 against
+PoseNet's 0.85 given a perfect plan). In a share of the windows (`noise_probability`) each active
+hand's palm in the input line h~ is displaced by a constant offset (uniform, up to `palm_noise`
+metres per axis) while the target plan h+ stays the recorded one, which ends on the contact: the
+plan must bring a displaced palm back. L_reg is measured against the undisplaced line.
 """
 
 from __future__ import annotations
@@ -73,7 +81,9 @@ class ControlNetLoss:
     def __init__(self, reg_weight: float = 0.1, pos_weight: float = 1.0, phase_weight: float = 1.0,
                  x_mean: torch.Tensor | None = None, x_std: torch.Tensor | None = None,
                  y_mean: torch.Tensor | None = None, y_std: torch.Tensor | None = None,
-                 contact_shift: float = 0.0, shift_probability: float = 0.75, seed: int = 0) -> None:
+                 contact_shift: float = 0.0, shift_probability: float = 0.75, palm_noise: float = 0.0,
+                 noise_probability: float = 0.5, seed: int = 0) -> None:
+        self.palm_noise, self.noise_probability = palm_noise, noise_probability
         self.reg_weight, self.pos_weight, self.phase_weight = reg_weight, pos_weight, phase_weight
         self.stats = [None if s is None else torch.as_tensor(s, dtype=torch.float32) for s in
                       (x_mean, x_std, y_mean, y_std)]
@@ -101,6 +111,21 @@ class ControlNetLoss:
         y[..., POS] -= plan_shift.reshape(b, t, -1) / y_std[POS]
         return x, y
 
+    def palm_displaced(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (normalised) with each active palm of a chosen window displaced from where the
+        recording has it (see the module docstring): the line's key k moves by offset * (1 - k/6)."""
+        x_std = self.stats[1]
+        if x_std is None:
+            raise ValueError("a displaced palm needs the normalisation stats")
+        b, t = x.shape[:2]
+        offset = (2 * torch.rand(b, 1, 2, 1, 3, generator=self.gen) - 1) * self.palm_noise
+        offset = offset * (torch.rand(b, 1, 1, 1, 1, generator=self.gen) < self.noise_probability)
+        u = torch.linspace(1.0, 0.0, NUM_KEYS)[None, None, None, :, None]
+        move = offset * u * mask[..., None, None]                                     # (B, T, 2, 7, 3)
+        x = x.clone()
+        x[..., LINE] += move.reshape(b, t, -1) / x_std[LINE].to(x.device)
+        return x
+
     def _metres(self, v: torch.Tensor, mean: torch.Tensor | None, std: torch.Tensor | None, sl: slice) -> torch.Tensor:
         v = v[..., sl]
         if std is not None:
@@ -117,6 +142,9 @@ class ControlNetLoss:
             mask = mask[:, None, :].expand(b, t, 2)
         if self.contact_shift > 0 and model.training:
             x, y = self.shifted(x, y, mask)
+        x_line = x                                   # the recorded line, for L_reg
+        if self.palm_noise > 0 and model.training:
+            x = self.palm_displaced(x, mask)
         pred, _ = model(x)
         if "valid" in batch:
             mask = mask * batch["valid"].to(pred.dtype)[..., None]
@@ -126,7 +154,7 @@ class ControlNetLoss:
         phase = slice(POS.stop, POS.stop + 2 * NUM_KEYS)
         err_phase = (pred[..., phase] - y[..., phase]).view(b, t, 2, NUM_KEYS).pow(2).mean(-1)
         x_mean, x_std, y_mean, y_std = self.stats
-        diff = self._metres(pred, y_mean, y_std, POS) - self._metres(x, x_mean, x_std, LINE)
+        diff = self._metres(pred, y_mean, y_std, POS) - self._metres(x_line, x_mean, x_std, LINE)
         diff = diff.view(b, t, 2, NUM_KEYS, 3)
         dist = (diff.pow(2).sum(-1) + 1e-8).sqrt().mean(-1)  # eps: finite gradient where they coincide
         l_pos = (err_pos * mask).sum() / n_on

@@ -94,7 +94,7 @@ def _t(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a))
 
 
-def prepare(net: str, data: dict[str, np.ndarray], contact_shift: float = 0.0
+def prepare(net: str, data: dict[str, np.ndarray], contact_shift: float = 0.0, palm_noise: float = 0.0
             ) -> tuple[dict, dict, dict[str, np.ndarray], Any]:
     """Normalised train/val tensors, the norm stats to export, and the loss for one network."""
     if net == "posenet":
@@ -109,7 +109,8 @@ def prepare(net: str, data: dict[str, np.ndarray], contact_shift: float = 0.0
         ym, ys = norm_stats(data["train_controlnet_y"], (0, 1))
         sets = [{"x": _t((data[f"{s}_controlnet_x"] - xm) / xs), "y": _t((data[f"{s}_controlnet_y"] - ym) / ys),
                  "mask": _t(data[f"{s}_controlnet_mask"].astype(np.float32))} for s in ("train", "val")]
-        loss = ControlNetLoss(x_mean=_t(xm), x_std=_t(xs), y_mean=_t(ym), y_std=_t(ys), contact_shift=contact_shift)
+        loss = ControlNetLoss(x_mean=_t(xm), x_std=_t(xs), y_mean=_t(ym), y_std=_t(ys), contact_shift=contact_shift,
+                              palm_noise=palm_noise)
         return sets[0], sets[1], {"controlnet/x_mean": xm, "controlnet/x_std": xs, "controlnet/y_mean": ym,
                                   "controlnet/y_std": ys}, loss
     if net == "contactnet":
@@ -159,10 +160,11 @@ def contactnet_new_chairs(out: Path, count: int, seed: int, progress: bool = Tru
 
 def train_one(net: str, data: dict[str, np.ndarray], out: Path, *, tiny: bool, seed: int,
               overrides: dict[str, Any], progress: bool = True, init: Path | None = None,
-              j_noise: float = 0.0, contact_shift: float = 0.0) -> dict[str, Any]:
+              j_noise: float = 0.0, contact_shift: float = 0.0, palm_noise: float = 0.0) -> dict[str, Any]:
     """Train one network (resuming its checkpoint if there is one; `init` starts from another run's
     final weights, e.g. to fine-tune); returns a summary."""
-    train, val, norm, loss = prepare(net, data, contact_shift if net == "controlnet" else 0.0)
+    on = net == "controlnet"
+    train, val, norm, loss = prepare(net, data, contact_shift if on else 0.0, palm_noise if on else 0.0)
     if j_noise > 0:
         if net != "posenet":
             raise ValueError("--j-noise applies to PoseNet only")
@@ -248,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="ContactNet: also learn from contacts on this many chairs the capture never used")
     ap.add_argument("--contact-shift", type=float, default=0.15,
                     help="ControlNet: move each window's contacts up to this many metres (0: off)")
+    ap.add_argument("--palm-noise", type=float, default=0.10,
+                    help="ControlNet: displace the palm in half the windows by up to this many metres (0: off)")
     ap.add_argument("--tiny", action="store_true", help="small networks, few epochs")
     ap.add_argument("--float16", action="store_true", help="store exported weights as float16")
     ap.add_argument("--ship", action="store_true", help=f"copy the export to {SHIPPED}")
@@ -286,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     for net in nets:
         summary = train_one(net, data, out, tiny=args.tiny, seed=args.seed, overrides=overrides,
                             progress=not args.no_progress, init=Path(args.init) if args.init else None,
-                            j_noise=args.j_noise, contact_shift=args.contact_shift)
+                            j_noise=args.j_noise, contact_shift=args.contact_shift,
+                            palm_noise=args.palm_noise)
         if rank == 0:
             print(f"{net}: {summary['seconds']} s, val loss {summary['first_val_loss']:.4f} -> "
                   f"{summary['best_val_loss']:.4f} (best)")

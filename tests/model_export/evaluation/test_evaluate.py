@@ -15,7 +15,7 @@ from couch_addon.core.styles import load_style_offsets
 from model_export.data.capture_format import read_index
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
-from model_export.evaluation.evaluate import evaluate
+from model_export.evaluation.evaluate import evaluate, lock_added_lean
 from model_export.training.dataset import sequence_features
 from model_export.training.styles import main as styles_main
 
@@ -51,6 +51,20 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
     assert (tmp_path / "ap_curve.png").stat().st_size > 5000
     report = (tmp_path / "report.md").read_text()
     assert "AP@5" in report and "No baseline model file" in report
+    assert 0.0 <= m["lock_added_lean_deg_mean"] <= m["lock_added_lean_deg_max"] < 90.0
+    assert "Trunk lean the contact lock adds" in report
+
+
+def test_lock_added_lean_counts_only_frames_the_lock_acts_on() -> None:
+    upright = np.zeros((10, 24, 3))
+    upright[:, JOINT_INDEX["Neck"], 2] = 0.5
+    leaned = upright.copy()
+    leaned[5:, JOINT_INDEX["Neck"]] = [0.5 * np.sin(np.radians(30)), 0.0, 0.5 * np.cos(np.radians(30))]
+    weights = np.zeros((10, 2))
+    assert lock_added_lean(upright, leaned, weights) == 0.0          # the lock never acts
+    weights[7, 1] = 0.4
+    assert lock_added_lean(upright, leaned, weights) == pytest.approx(30.0)
+    assert lock_added_lean(leaned, upright, weights) == 0.0          # a lock that straightens adds none
 
 
 def test_baseline_control_block_is_the_same_from_the_dataset_and_at_run_time() -> None:

@@ -281,6 +281,49 @@ def test_controlnet_shifted_contacts_move_line_and_plan_together() -> None:
     assert torch.equal(a, b)
 
 
+def test_controlnet_displaced_palm_moves_only_the_input_line_and_keeps_l_reg_on_the_recording() -> None:
+    """A displaced palm moves the line's key 0 by the offset and its later keys by less (the line
+    still ends on the contact), the same offset on every frame of a window; the target plan and the
+    phases stay, a hand without a contact is never touched; L_reg is measured against the
+    recorded line, so a plan on the recorded line costs no L_reg even in a displaced window."""
+    torch.manual_seed(0)
+    stats = {"x_mean": torch.zeros(68), "x_std": torch.full((68,), 2.0), "y_mean": torch.zeros(56),
+             "y_std": torch.full((56,), 0.5)}
+    loss_fn = ControlNetLoss(**stats, palm_noise=0.1, noise_probability=1.0)
+    x = torch.randn(3, 4, 68)
+    mask = torch.tensor([1.0, 0.0]).expand(3, 4, 2).clone()      # only the left hand has a contact
+    xd = loss_fn.palm_displaced(x, mask)
+    line = ((xd - x)[..., :21] * 2.0).reshape(3, 4, 7, 3)        # metres
+    offset = line[:, :, 0]                                        # (3, 4, 3)
+    assert torch.all(offset.abs() <= 0.1) and torch.all(offset.abs().sum(-1) > 0)
+    assert torch.allclose(offset, offset[:, :1].expand(3, 4, 3), atol=1e-6)  # constant over a window
+    u = torch.linspace(1.0, 0.0, 7)
+    assert torch.allclose(line, offset[:, :, None, :] * u[None, None, :, None], atol=1e-6)
+    assert torch.equal(xd[..., 21:], x[..., 21:])                 # right hand's line and all phases
+    y = torch.zeros(3, 4, 56)
+    y[..., :42] = x[..., :42] * 2.0 / 0.5                         # the plan lies on the recorded line
+    wrapped = _FixedOutput(y, training=True)
+    _, parts = loss_fn(wrapped, {"x": x, "y": y, "mask": mask})
+    assert parts["reg"] < 1e-3 and parts["pos"] == 0.0
+    assert not torch.equal(wrapped.seen, x)                       # the network saw the displaced line
+    wrapped.eval()
+    loss_fn(wrapped, {"x": x, "y": y, "mask": mask})
+    assert torch.equal(wrapped.seen, x)                           # evaluation is never displaced
+
+
+class _FixedOutput(torch.nn.Module):
+    """A 'network' that returns a fixed output and remembers its input (training mode on)."""
+
+    def __init__(self, out: torch.Tensor, training: bool) -> None:
+        super().__init__()
+        self.out, self.seen = out, None
+        self.train(training)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, None]:
+        self.seen = x
+        return self.out, None
+
+
 def test_contactnet_loss_ignores_absent_coordinates() -> None:
     torch.manual_seed(0)
     model = ContactNet(TINY_CONTACT).eval()
