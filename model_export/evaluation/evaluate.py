@@ -19,7 +19,11 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
   contacts are shifted by 10 cm along +-x, +-y, +-z (chair frame) and the scene rolled out again;
   per hand, the palm at its closest approach to the shifted contact, minus the unshifted run's palm
   chosen the same way (closest to the shifted contact), projected on the shift, over the shift's
-  length. A hand that ignores its contact scores 0, one that follows it 1;
+  length. A hand that ignores its contact scores 0, one that follows it 1. The selection is
+  biased low where the unshifted palm passes near the shifted contact on its way (a hand coming
+  down onto its contact passes 5 cm from a contact raised by 10 cm: such a shift scores about 0
+  even when the shifted palm reaches it), so `control_response_hold` gives the same slope from
+  the palms' mean positions over the frames PoseNet labels the hand in contact;
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
   distance from each sample to the closest ground-truth contact pair of that seat;
 - lock-added lean: per clip, the most trunk lean (pelvis->neck from vertical) the contact lock adds
@@ -165,11 +169,13 @@ def lock_added_lean(raw: np.ndarray, locked: np.ndarray, weights: np.ndarray) ->
 CONTROL_SHIFT = 0.10  # m
 
 
-def palm_track(models: Models, sc: dict[str, Any], field: MeshField, contacts: np.ndarray) -> np.ndarray:
-    """(T, 2, 3) raw palms of one test scene rolled out with the given contacts (chair frame)."""
+def palm_track(models: Models, sc: dict[str, Any], field: MeshField, contacts: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Raw palms (T, 2, 3) and PoseNet's hand-contact labels (T, 2) of one test scene rolled out
+    with the given contacts (chair frame)."""
     scene = make_scene(field, np.zeros(4), sc["goal"], contacts, sc["chair"].bounds())
     out = rollout(models, sc["body"], scene, sc["start"], sc["yaw"], int(SECONDS * F.FPS))
-    return out["joints"][:, [22, 23]]
+    return out["joints"][:, [22, 23]], out["labels"][:, 3:5]
 
 
 def closest_approach(palms: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -177,28 +183,45 @@ def closest_approach(palms: np.ndarray, target: np.ndarray) -> np.ndarray:
     return palms[np.argmin(np.linalg.norm(palms - target, axis=-1))]
 
 
+HOLD_MIN_FRAMES = 5
+
+
+def hold_position(palms: np.ndarray, labels: np.ndarray) -> np.ndarray | None:
+    """The mean palm (3,) over the frames PoseNet labels it in contact (> 0.5, as the lock reads
+    them; ours and the baseline alike); None if it never is."""
+    held = labels > 0.5
+    return palms[held].mean(0) if held.sum() >= HOLD_MIN_FRAMES else None
+
+
 def control_response(models: Models, test: list[dict[str, Any]], fields: dict[str, MeshField],
                      scenes_used: int = 12, shift: float = CONTROL_SHIFT) -> dict[str, Any]:
-    """The palm's response to a shift of its contact (see the module docstring): mean, per axis."""
+    """The palm's response to a shift of its contact (see the module docstring): mean, per axis,
+    and the same from the hold positions (`control_response_hold`)."""
     per_axis: dict[str, list[float]] = {"x": [], "y": [], "z": []}
+    hold: list[float] = []
     with_contacts = [sc for sc in test if not np.isnan(sc["contacts"][:, 0]).all()][:scenes_used]
     for sc in with_contacts:
         field = fields[sc["chair"].chair_id]
         hands = np.flatnonzero(~np.isnan(sc["contacts"][:, 0]))
-        base = palm_track(models, sc, field, sc["contacts"])
+        base, base_label = palm_track(models, sc, field, sc["contacts"])
         for axis, name in enumerate("xyz"):
             for sign in (1.0, -1.0):
                 delta = np.zeros(3)
                 delta[axis] = sign * shift
                 moved = sc["contacts"].copy()
                 moved[hands] += delta
-                shifted = palm_track(models, sc, field, moved)
+                shifted, shifted_label = palm_track(models, sc, field, moved)
                 for h in hands:
                     gain = closest_approach(shifted[:, h], moved[h]) - closest_approach(base[:, h], moved[h])
                     per_axis[name].append(float(gain @ delta / shift ** 2))
+                    a = hold_position(base[:, h], base_label[:, h])
+                    b = hold_position(shifted[:, h], shifted_label[:, h])
+                    if a is not None and b is not None:
+                        hold.append(float((b - a) @ delta / shift ** 2))
     allv = [v for vs in per_axis.values() for v in vs]
     return {"control_response": float(np.mean(allv)) if allv else float("nan"),
             **{f"control_response_{k}": float(np.mean(v)) if v else float("nan") for k, v in per_axis.items()},
+            "control_response_hold": float(np.mean(hold)) if hold else float("nan"),
             "control_response_hands": len(allv) // 6}
 
 
@@ -385,6 +408,10 @@ def report_md(m: dict[str, Any]) -> str:
         f"z {m['control_response_z']:.2f}; 0 = ignores the contact, 1 = follows it)"
         + (f"; baseline {m['baseline_control_response']:.2f}." if m.get("baseline_control_response") is not None
            else "."), "",
+        f"Measured on the hold positions instead (the mean palm while PoseNet labels the hand in contact): "
+        f"{m.get('control_response_hold', float('nan')):.2f}"
+        + (f"; baseline {m['baseline_control_response_hold']:.2f}."
+           if m.get("baseline_control_response_hold") is not None else "."), "",
         "## Diversity (Table 3) and quality", "",
         "| | ours | ground truth | ratio |", "|---|---|---|---|",
         f"| APD approach | {m['apd_approach']:.3f} | {m['gt_apd_approach']:.3f} | "

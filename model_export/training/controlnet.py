@@ -28,7 +28,10 @@ LSTM plan a release instead of the last 7 cm (closed loop, hold-position respons
 PoseNet's 0.85 given a perfect plan). In a share of the windows (`noise_probability`) each active
 hand's palm in the input line h~ is displaced by a constant offset (uniform, up to `palm_noise`
 metres per axis) while the target plan h+ stays the recorded one, which ends on the contact: the
-plan must bring a displaced palm back. L_reg is measured against the undisplaced line.
+plan must bring a displaced palm back. L_reg is measured against the undisplaced line. Measured
+(session 5, 30 epochs at 0.10 m from the shift-trained ControlNet): the hold-position response
+did not improve (0.55 against 0.58 on 6 scenes): in the failing holds ControlNet already plans
+onto the contact and PoseNet keeps the palm off it, so it is off by default.
 """
 
 from __future__ import annotations

@@ -250,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="ContactNet: also learn from contacts on this many chairs the capture never used")
     ap.add_argument("--contact-shift", type=float, default=0.15,
                     help="ControlNet: move each window's contacts up to this many metres (0: off)")
-    ap.add_argument("--palm-noise", type=float, default=0.10,
+    ap.add_argument("--palm-noise", type=float, default=0.0,
                     help="ControlNet: displace the palm in half the windows by up to this many metres (0: off)")
     ap.add_argument("--tiny", action="store_true", help="small networks, few epochs")
     ap.add_argument("--float16", action="store_true", help="store exported weights as float16")

@@ -15,7 +15,7 @@ from couch_addon.core.styles import load_style_offsets
 from model_export.data.capture_format import read_index
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
-from model_export.evaluation.evaluate import evaluate, lock_added_lean
+from model_export.evaluation.evaluate import evaluate, hold_position, lock_added_lean
 from model_export.training.dataset import sequence_features
 from model_export.training.styles import main as styles_main
 
@@ -36,7 +36,8 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
     for key in ("contact_distance_cm", "ap3", "ap5", "ap7", "ap9", "contact_distance_cm_locked",
                 "baseline_contact_distance_cm", "baseline_ap5", "apd_approach", "apd_sit", "gt_apd_approach",
                 "gt_apd_sit", "sit_success", "contactnet_apd_cm", "gt_contact_apd_cm", "contactnet_min_dist_cm",
-                "penetration_cm", "gt_penetration_cm", "foot_skate_cms", "gt_foot_skate_cms", "sequences"):
+                "penetration_cm", "gt_penetration_cm", "foot_skate_cms", "gt_foot_skate_cms", "sequences",
+                "control_response", "control_response_hold", "lock_added_lean_deg_max"):
         assert key in saved, key
     assert saved["sequences"] == 3 and saved["baseline_contact_distance_cm"] is None
     # Locked palms rest a palm radius (2.2-2.7 cm for these bodies) above their contacts.
@@ -53,6 +54,17 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
     assert "AP@5" in report and "No baseline model file" in report
     assert 0.0 <= m["lock_added_lean_deg_mean"] <= m["lock_added_lean_deg_max"] < 90.0
     assert "Trunk lean the contact lock adds" in report
+
+
+def test_hold_position_is_the_mean_palm_while_labelled_in_contact() -> None:
+    palms = np.zeros((20, 3))
+    palms[:, 0] = np.arange(20) / 10.0
+    labels = np.zeros(20)
+    assert hold_position(palms, labels) is None
+    labels[10:16] = 0.9
+    assert np.allclose(hold_position(palms, labels), [1.25, 0.0, 0.0])
+    labels[10:16] = 0.4                                   # under 0.5: not a contact, as the lock reads it
+    assert hold_position(palms, labels) is None
 
 
 def test_lock_added_lean_counts_only_frames_the_lock_acts_on() -> None:
