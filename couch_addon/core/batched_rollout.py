@@ -251,7 +251,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         local = global_to_local(glob, out=rec["local_rot"][:, i] if direct else None)
         for kk, r in enumerate(rows_a):
             ck = clocks[r]
-            ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r])
+            ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r], float(joints[r, 0, 2]))
             phase[r], sitting[r] = ck.phase, ck.sitting
         g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows],
                                                  out=(rec["glob_rot"][:, i], rec["joints"][:, i]) if direct else None)

@@ -53,6 +53,11 @@ IDLE_BEFORE = 0.5                             # s standing before walking off
 TURN_SECONDS = 1.3                            # the final turn / back-up to the stand point
 SEATED_SECONDS = 4.0                          # seated before standing up (when asked to)
 STAND_SECONDS = 1.2
+# The capture's stand-up root (median over 111 sequences): still for 11 frames after the stand
+# start (the trunk leans forward), forward onto the feet by frame 33.
+STAND_ROOT_START, STAND_ROOT_END = 11, 33
+WALK_PHASE_FADE = 8
+SIT_PAUSE = 4                                 # frames standing still between the turn and the sit-down
 LABEL_SMOOTH = 11                             # frames: the capture's soft action labels
 
 
@@ -84,6 +89,7 @@ class Track:
     seated: int
     stand_start: int | None = None
     stood: int | None = None
+    stand_z: float = float("nan")     # the body's standing pelvis height (the sit phase's 0)
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -119,7 +125,7 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     xy, yaw = [walk.xy], [walk.yaw]
     labels = [np.repeat([[1.0, 0.0, 0.0]], len(walk.xy), 0)]
     labels[0][walk.move_start:walk.move_end + 1] = [0.0, 1.0, 0.0]
-    sit_start = len(walk.xy) + 4
+    sit_start = len(walk.xy) + SIT_PAUSE
     seated = sit_start + int(round(SIT_SECONDS * F.FPS))
     n_pause = sit_start - len(walk.xy)
     xy.append(np.repeat(stand[None], n_pause, 0))
@@ -137,10 +143,13 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     if stand_up:
         stand_start = sit_start + len(t)
         n_rise = int(round(STAND_SECONDS * F.FPS))
-        u = smoothstep(np.arange(1, n_rise + 1) / n_rise)[:, None]
+        # The capture's stand-up: still "sit" until stood (its labels), the root forward over the
+        # feet along its median curve (the pelvis rising 3-4 frames behind it). Labelled "walk"
+        # and moving from the first frame, PoseNet stood up straight over the seat in 0.2 s.
+        u = smoothstep((np.arange(1, n_rise + 1) - STAND_ROOT_START) / (STAND_ROOT_END - STAND_ROOT_START))[:, None]
         xy.append(goal_c[:2] + u * (stand - goal_c[:2]))
         yaw.append(np.zeros(n_rise))
-        labels.append(np.repeat([[0.0, 1.0, 0.0]], n_rise, 0))
+        labels.append(np.repeat(SIT[None], n_rise, 0))
         stood = stand_start + n_rise
         side = 1.0 if start_c[0] >= goal_c[0] else -1.0     # leave towards the side it came from
         p1 = stand + np.array([0.0, -0.9])
@@ -174,7 +183,8 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
         goal_pos[stand_start:] = end
         goal_yaw[stand_start:] = leave_yaw + pose[3]
         goal_action[stand_start:] = [0.0, 1.0, 0.0]
-    return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood)
+    return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood,
+                 float(body.standing_pelvis_height))
 
 
 @dataclass
@@ -281,20 +291,54 @@ def _mask_control(control: np.ndarray, active: np.ndarray) -> np.ndarray:
     return out
 
 
-def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple[float, bool]:
+# The sit phase never moves faster than the capture's fastest transitions (its phase ramps run
+# 31-79 frames sitting down and 28-69 standing up, over the first 200 sequences): PoseNet's raw Phi
+# jumps (0.58 on the first sit-down frame after a walk, 1 -> 0.6 in two frames at the stand-up),
+# and the pose and the grounding follow the phase, so a jump there is a pop in the body.
+SIT_FASTEST_SECONDS = 1.0
+STAND_FASTEST_SECONDS = 0.9
+
+
+def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track,
+                pelvis_z: float | None = None) -> tuple[float, bool]:
     """Phi for frame i+1 and whether it is the sit phase. Walking: the network's cycle. Sitting
-    down: the network's, but never slower than the capture's median sit-down; seated: 1; standing
-    up: never slower than the stand-up's length back to 0."""
+    down: the network's, but never slower than the capture's median sit-down and never faster
+    than its fastest; seated: 1; standing up: the same two bounds back to 0. The sit phase starts
+    from how far the pelvis (`pelvis_z`, frame i's) already is between standing and the seat, as
+    the capture's phase does (its sit start is where the pelvis starts down): PoseNet starts
+    lowering the body a few frames before the track's sit start, and a phase that restarts at 0
+    there pulls it back up (a pop); the walk cycle's value is no sit phase."""
     nxt = i + 1
     if track.stand_start is not None and nxt >= track.stand_start:
         if track.stood is not None and nxt >= track.stood:
             return _walk_phase(predicted), False
         clock = 1.0 - (nxt - track.stand_start) / (STAND_SECONDS * F.FPS)
-        return _clip(float(min(predicted[0], clock, st.phase)), 0.0, 1.0), True
+        prev = st.phase if st.sitting else 1.0
+        fastest = prev - 1.0 / (STAND_FASTEST_SECONDS * F.FPS)
+        return _clip(max(float(min(predicted[0], clock, prev)), fastest), 0.0, 1.0), True
     if nxt >= track.sit_start:
         clock = (nxt - track.sit_start) / (SIT_SECONDS * F.FPS)
-        return _clip(float(max(predicted[0], clock, st.phase if st.sitting else 0.0)), 0.0, 1.0), True
-    return _walk_phase(predicted), False
+        prev = st.phase if st.sitting else 0.0
+        fastest = prev + 1.0 / (SIT_FASTEST_SECONDS * F.FPS)
+        return _clip(min(float(max(predicted[0], clock, prev)), fastest), 0.0, 1.0), True
+    pause = track.sit_start - SIT_PAUSE
+    if nxt >= pause:
+        return 0.0, False
+    walk = _walk_phase(predicted)
+    if nxt >= pause - WALK_PHASE_FADE:
+        w = (nxt - pause + WALK_PHASE_FADE + 1) / (WALK_PHASE_FADE + 1)
+        return walk + ((1.0 - 1e-6 if walk >= 0.5 else 0.0) - walk) * w, False
+    return walk, False
+
+
+def _down_share(track: Track, pelvis_z: float | None) -> float:
+    """How far a pelvis at height `pelvis_z` is down from standing to the seat goal (0..1; 0 when
+    unknown)."""
+    if pelvis_z is None:
+        return 0.0
+    drop = track.stand_z - float(track.goal_pos[track.sit_start, 2])
+    share = (track.stand_z - pelvis_z) / drop if drop > 1e-6 else 0.0
+    return _clip(share, 0.0, 1.0) if share == share else 0.0
 
 
 def _clip(v: float, lo: float, hi: float) -> float:
@@ -330,7 +374,7 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     # joints are what a rig keyed with these rotations shows. Palms (22, 23) follow the wrists.
     glob = np.concatenate([glob22, glob22[[PARENTS[22], PARENTS[23]]]])
     local = global_to_local(glob)
-    phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track)
+    phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track, float(st.joints[0, 2]))
     # Grounding: PoseNet's pelvis height drifts down when it is fed its own J (the whole body sinks
     # 5-7 cm into the floor within a second of walking); standing and walking, the lower foot is on
     # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting.
