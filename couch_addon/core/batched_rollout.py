@@ -25,6 +25,8 @@ from . import features as F
 from . import sensors
 from .nets import Models
 from .rollout import (
+    CONTROL_FADE,
+    CONTROL_FADE_DIST,
     INPUT_CLIP,
     PIVOT_FRAME,
     SEATED_STYLES,
@@ -231,6 +233,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             c_in = np.where(fresh[:, None], control[rows], c_prev) if fresh.any() else c_prev
             x[:, _XC] = np.where(per_frame.mask[rows, i], c_in, np.float32(0.0))
             _anchor(x[:, _XC], hands, contacts0[rows], rot_i, active, c_prev_ok | step)
+            x[:, _XC] *= per_frame.weight[rows, i][:, None]        # rollout.control_weight
         x[:, _XJ] = net_j[rows] if i > 0 else j_first[rows]
         ph = phase[rows]                                          # F.phase_block, written in place
         ang = 2 * np.pi * ph
@@ -251,7 +254,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         local = global_to_local(glob, out=rec["local_rot"][:, i] if direct else None)
         for kk, r in enumerate(rows_a):
             ck = clocks[r]
-            ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r], float(joints[r, 0, 2]))
+            ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r])
             phase[r], sitting[r] = ck.phase, ck.sitting
         g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows],
                                                  out=(rec["glob_rot"][:, i], rec["joints"][:, i]) if direct else None)
@@ -288,6 +291,7 @@ class _FrameTables:
     rot: np.ndarray         # (N, T + 1, 3, 3) rot_z(yaw)
     active: np.ndarray      # (N, T + 1, 2) bool
     mask: np.ndarray        # (N, T + 1, 56) bool: C's entries of the driven hands
+    weight: np.ndarray      # (N, T + 1) rollout.control_weight
 
     @classmethod
     def of(cls, tr: _Tracks, tracks: list[Track], contacts: np.ndarray, total: int) -> _FrameTables:
@@ -295,16 +299,21 @@ class _FrameTables:
         root = np.zeros((n, total + 1, 3))
         root[..., :2] = tr.xy[:, :total + 1]
         yaw = tr.yaw[:, :total + 1].copy()
-        near = np.linalg.norm((tr.goal_pos[:, :total + 1] - root)[..., :2], axis=-1) < F.CONTROL_RADIUS
+        dist = np.linalg.norm((tr.goal_pos[:, :total + 1] - root)[..., :2], axis=-1)
+        near = dist < F.CONTROL_RADIUS
         stand = np.array([t.stand_start if t.stand_start is not None else -1 for t in tracks])
         frame = np.arange(total + 1)
-        seat_goal = (stand[:, None] < 0) | (frame[None] < stand[:, None])
+        seat_goal = (stand[:, None] < 0) | (frame[None] < stand[:, None] + CONTROL_FADE)
+        weight = np.clip((F.CONTROL_RADIUS - dist) / CONTROL_FADE_DIST, 0.0, 1.0)
+        after = (stand[:, None] >= 0) & (frame[None] >= stand[:, None])
+        weight = np.where(after, weight * np.clip(1.0 - (frame[None] - stand[:, None] + 1) / (CONTROL_FADE + 1), 0.0,
+                                                  1.0), weight)
         active = ~np.isnan(contacts[:, None, :, 0]) & (near & seat_goal)[..., None]
         hand = np.zeros((2, F.CONTROL_SIZE), bool)
         for h in range(2):
             hand[h, h * 21:(h + 1) * 21] = hand[h, 42 + h * _KEYS:42 + (h + 1) * _KEYS] = True
         mask = (active[..., :, None] & hand).any(-2)
-        return cls(root, yaw, rot_z(yaw), active, mask)
+        return cls(root, yaw, rot_z(yaw), active, mask, weight)
 
 
 def _clip_bounds(models: Models) -> tuple[np.ndarray, np.ndarray]:

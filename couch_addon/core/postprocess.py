@@ -207,14 +207,25 @@ def palm_targets(contacts: np.ndarray, height: float, sdf: Sdf | None = None) ->
     if sdf is None:
         c[ok, 2] += r
         return c
-    p = c[ok]
-    for _ in range(3):
-        e = 1e-3
-        grad = np.stack([(sdf(p + e * np.eye(3)[k]) - sdf(p - e * np.eye(3)[k])) / (2 * e) for k in range(3)], -1)
-        grad /= np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-9)
-        p = p + np.maximum(r - sdf(p), 0.0)[:, None] * grad
-    c[ok] = p
+    c[ok] = push_out(c[ok], sdf, r)
     return c
+
+
+def push_out(points: np.ndarray, sdf: Sdf, radius: float, steps: int = 3) -> np.ndarray:
+    """(N, 3) points moved out of the chair along the distance field's gradient until they are at
+    least `radius` from its surface (points already that far stay where they are)."""
+    p = np.asarray(points, float).copy()
+    e = 1e-3
+    for _ in range(steps):
+        d = sdf(p)
+        bad = d < radius
+        if not bad.any():
+            break
+        q = p[bad]
+        grad = np.stack([(sdf(q + e * np.eye(3)[k]) - sdf(q - e * np.eye(3)[k])) / (2 * e) for k in range(3)], -1)
+        grad /= np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-9)
+        p[bad] = q + (radius - d[bad])[:, None] * grad
+    return p
 
 
 def _smooth(x: np.ndarray, frames: int) -> np.ndarray:
@@ -334,8 +345,10 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
             out = left * (1.0 if h == 0 else -1.0)
             pole = np.array([0.0, 0.0, -1.0]) + 0.5 * out - 0.3 * fwd     # elbows down, out and back
             reach = arm_reach(body, arm) / (body.bone_length(arm[1]) + body.bone_length(arm[2]))
-            _pin_limb(glob, joints, body, arm, palm + weights[on, h, None] * (targets[h] - palm), on, pole,
-                      reach=reach, soft=REACH_AIM * reach)
+            goal = palm + weights[on, h, None] * (targets[h] - palm)
+            if sdf is not None:     # on the way to the contact too, the palm never goes into the chair
+                goal = push_out(goal, sdf, PALM_RADIUS_FRACTION * body.height)
+            _pin_limb(glob, joints, body, arm, goal, on, pole, reach=reach, soft=REACH_AIM * reach)
     if foot_contact is not None:
         _pivot_feet(glob, joints, fwd, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)

@@ -20,7 +20,7 @@ from . import features as F
 from . import sensors
 from .mesh_field import MeshField
 from .nets import Models
-from .path import plan_path, walk_track
+from .path import plan_path, turn_to, walk_track
 from .postprocess import contact_weights, lock_contacts
 from .procedural_chairs import chair_to_world, world_to_chair
 from .skeleton import (
@@ -56,7 +56,10 @@ STAND_SECONDS = 1.2
 # The capture's stand-up root (median over 111 sequences): still for 11 frames after the stand
 # start (the trunk leans forward), forward onto the feet by frame 33.
 STAND_ROOT_START, STAND_ROOT_END = 11, 33
-WALK_PHASE_FADE = 8
+WALK_PHASE_FADE = 8                           # frames: the walk cycle eases to its nearer end before the pause
+GOAL_BLEND = 10                               # frames: the goal moves from the seat to the walk's end
+CONTROL_FADE = 10                             # frames: the control signal eases out after the stand start
+CONTROL_FADE_DIST = 0.25                      # m: and in over this much of the approach inside CONTROL_RADIUS
 SIT_PAUSE = 4                                 # frames standing still between the turn and the sit-down
 LABEL_SMOOTH = 11                             # frames: the capture's soft action labels
 
@@ -89,7 +92,6 @@ class Track:
     seated: int
     stand_start: int | None = None
     stood: int | None = None
-    stand_z: float = float("nan")     # the body's standing pelvis height (the sit phase's 0)
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -180,11 +182,14 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     if stand_start is not None:
         end = chair_to_world(np.array([[leave_end[0], leave_end[1], 0.0]]), pose)[0]
         end[2] = body.standing_pelvis_height
-        goal_pos[stand_start:] = end
-        goal_yaw[stand_start:] = leave_yaw + pose[3]
-        goal_action[stand_start:] = [0.0, 1.0, 0.0]
-    return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood,
-                 float(body.standing_pelvis_height))
+        # The goal hands over from the seat to the walk's end over GOAL_BLEND frames: switched in
+        # one frame, the head jerked (60-90 m/s²) at every stand start (issue 12).
+        w = smoothstep(np.arange(1, n - stand_start + 1) / (GOAL_BLEND + 1))[:, None]
+        goal_pos[stand_start:] += w * (end - goal_pos[stand_start:])
+        turn = turn_to(leave_yaw + pose[3], float(scene.goal_yaw)) - float(scene.goal_yaw)
+        goal_yaw[stand_start:] += w[:, 0] * turn
+        goal_action[stand_start:] += w * (np.array([0.0, 1.0, 0.0]) - goal_action[stand_start:])
+    return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood)
 
 
 @dataclass
@@ -228,10 +233,22 @@ def standing_state(body: Body, start: np.ndarray, yaw: float) -> State:
 
 
 def control_active(i: int, st: State, scene: Scene, track: Track) -> np.ndarray:
-    """(2,) which hands ControlNet drives at frame i: a contact, near the seat goal, before standing up."""
+    """(2,) which hands ControlNet drives at frame i: a contact, near the seat goal, before standing
+    up (and over the CONTROL_FADE frames the signal eases out, `control_weight`)."""
     near = np.linalg.norm((track.goal_pos[i] - st.root)[:2]) < F.CONTROL_RADIUS
-    seat_goal = track.stand_start is None or i < track.stand_start
+    seat_goal = track.stand_start is None or i < track.stand_start + CONTROL_FADE
     return ~np.isnan(scene.contacts[:, 0]) & near & seat_goal
+
+
+def control_weight(i: int, distance: float, track: Track) -> float:
+    """How much of the control signal PoseNet sees at frame i, the root `distance` m on the ground
+    from the goal: it eases in over CONTROL_FADE_DIST inside CONTROL_RADIUS and out over
+    CONTROL_FADE frames from the stand start. Switched on and off in one frame, the hands' signal
+    appearing or vanishing jerked the head by 60-90 m/s² (issue 12)."""
+    w = _clip((F.CONTROL_RADIUS - distance) / CONTROL_FADE_DIST, 0.0, 1.0)
+    if track.stand_start is not None and i >= track.stand_start:
+        w *= _clip(1.0 - (i - track.stand_start + 1) / (CONTROL_FADE + 1), 0.0, 1.0)
+    return w
 
 
 def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndarray,
@@ -249,6 +266,9 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         control = control if control is not None else st.control
         control = control if control is not None else np.zeros(F.CONTROL_SIZE)
         control = _anchor_control(_mask_control(control, active), st, scene, active)
+        if active.any():
+            dist = float(np.linalg.norm((track.goal_pos[i] - st.root)[:2]))
+            control = np.asarray(control, np.float64) * control_weight(i, dist, track)
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
     if st.net_j is not None:
         j_block = st.net_j
@@ -299,15 +319,14 @@ SIT_FASTEST_SECONDS = 1.0
 STAND_FASTEST_SECONDS = 0.9
 
 
-def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track,
-                pelvis_z: float | None = None) -> tuple[float, bool]:
+def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple[float, bool]:
     """Phi for frame i+1 and whether it is the sit phase. Walking: the network's cycle. Sitting
     down: the network's, but never slower than the capture's median sit-down and never faster
-    than its fastest; seated: 1; standing up: the same two bounds back to 0. The sit phase starts
-    from how far the pelvis (`pelvis_z`, frame i's) already is between standing and the seat, as
-    the capture's phase does (its sit start is where the pelvis starts down): PoseNet starts
-    lowering the body a few frames before the track's sit start, and a phase that restarts at 0
-    there pulls it back up (a pop); the walk cycle's value is no sit phase."""
+    than its fastest, from 0; seated: 1; standing up: the same two bounds back to 0. The capture's
+    phase is 0 while standing still before the sit-down; fed the walk cycle there (near 1, "seated"
+    in the sit phase's terms) PoseNet started lowering the body, and the sit phase's 0 then pulled
+    it back up (a pop), so the cycle fades to its nearer end over WALK_PHASE_FADE frames and the
+    pause is 0."""
     nxt = i + 1
     if track.stand_start is not None and nxt >= track.stand_start:
         if track.stood is not None and nxt >= track.stood:
@@ -329,16 +348,6 @@ def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track,
         w = (nxt - pause + WALK_PHASE_FADE + 1) / (WALK_PHASE_FADE + 1)
         return walk + ((1.0 - 1e-6 if walk >= 0.5 else 0.0) - walk) * w, False
     return walk, False
-
-
-def _down_share(track: Track, pelvis_z: float | None) -> float:
-    """How far a pelvis at height `pelvis_z` is down from standing to the seat goal (0..1; 0 when
-    unknown)."""
-    if pelvis_z is None:
-        return 0.0
-    drop = track.stand_z - float(track.goal_pos[track.sit_start, 2])
-    share = (track.stand_z - pelvis_z) / drop if drop > 1e-6 else 0.0
-    return _clip(share, 0.0, 1.0) if share == share else 0.0
 
 
 def _clip(v: float, lo: float, hi: float) -> float:
@@ -374,7 +383,7 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     # joints are what a rig keyed with these rotations shows. Palms (22, 23) follow the wrists.
     glob = np.concatenate([glob22, glob22[[PARENTS[22], PARENTS[23]]]])
     local = global_to_local(glob)
-    phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track, float(st.joints[0, 2]))
+    phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track)
     # Grounding: PoseNet's pelvis height drifts down when it is fed its own J (the whole body sinks
     # 5-7 cm into the floor within a second of walking); standing and walking, the lower foot is on
     # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting.
