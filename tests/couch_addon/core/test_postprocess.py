@@ -178,3 +178,20 @@ def test_a_foot_pulled_back_to_stand_up_is_planted_anew(pelvis_moves: bool) -> N
         assert w[:, 0].min() == 0.0                                 # briefly free in between
     else:
         assert np.allclose(targets[:, 0, :2], first) and np.all(w[:, 0] == 1.0)          # a still body keeps it
+
+
+def test_push_out_lifts_points_inside_a_surface_and_leaves_the_rest() -> None:
+    """The lock never pins a palm inside the chair: points closer than the radius to a box's
+    surface (or inside it) go out along the field's normal to exactly the radius."""
+    from couch_addon.core.postprocess import push_out
+
+    def box(p: np.ndarray) -> np.ndarray:          # signed distance to the box |x|, |y| < 0.3, 0 < z < 0.5
+        q = np.abs(p - np.array([0.0, 0.0, 0.25])) - np.array([0.3, 0.3, 0.25])
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(-1), 0.0)
+
+    pts = np.array([[0.0, 0.0, 0.47], [0.1, 0.0, 0.51], [0.0, 0.0, 0.7], [0.28, 0.0, 0.3]])
+    out = push_out(pts, box, 0.02)
+    assert box(out) == pytest.approx([0.02, 0.02, 0.2, 0.02], abs=2e-3)
+    np.testing.assert_allclose(out[2], pts[2])                              # far enough: untouched
+    np.testing.assert_allclose(out[0, :2], pts[0, :2], atol=1e-6)           # straight up off the top
+    assert out[3, 0] == pytest.approx(0.32, abs=2e-3) and out[3, 2] == pytest.approx(0.3, abs=1e-6)   # out the side

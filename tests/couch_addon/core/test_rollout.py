@@ -175,3 +175,47 @@ def test_the_raw_palm_follows_its_contact(models, chair_scene) -> None:
     moved = float((p1 - p0) @ shift / np.linalg.norm(shift))
     assert moved > 0.07, f"the palm moved {moved * 100:.1f} cm for a 10 cm shift of its contact"
     assert np.linalg.norm(p1 - c1) < 0.08 and np.linalg.norm(p0 - c0) < 0.08
+
+
+def test_transitions_have_no_pops_and_the_sit_phase_never_jumps(models, chair_scene) -> None:
+    """Issue 12: the walk cycle fades into the pause, the sit phase starts from 0 and moves no faster
+    than the capture's fastest transitions, and the stand-up is labelled and timed as the capture's,
+    so the body core never pops at the sit-down or the stand-up (before: 47-237 m/s² there)."""
+    from couch_addon.core.motion_quality import accelerations
+    from couch_addon.core.rollout import SIT_FASTEST_SECONDS, SIT_PAUSE, STAND_FASTEST_SECONDS, sit_phase
+
+    chair, field, body, pose, goal = chair_scene
+    start = _start(pose, (0.4, -3.0))
+    out = rollout(models, body, make_scene(field, pose, goal), start, float(yaw_of_direction(goal[:2] - start)), 480,
+                  stand_up=True)
+    sit0, seated, stand0, stood = out["events"]
+    ph = sit_phase(out)
+    step = np.diff(ph)
+    assert step.max() <= 1.0 / (SIT_FASTEST_SECONDS * F.FPS) + 1e-9
+    assert -step.min() <= 1.0 / (STAND_FASTEST_SECONDS * F.FPS) + 1e-9
+    assert np.all(out["phase"][sit0 - SIT_PAUSE:sit0 - 1] == 0.0)      # output k is frame k + 1: the pause
+    core = [0, 3, 6, 9, 12, 15, 16, 17]
+    acc = accelerations(out["joints"], F.FPS)[:, core].max(1)
+    for event in (sit0, stand0):
+        window = acc[event - 15:event + 25]
+        assert window.max() < 30.0, (event, window.round(0))
+    # The stand-up is still the sit action until stood (the capture's labels), the pelvis rising
+    # over at least 0.3 s (it rose in 0.2 s when the rise frames were labelled walking).
+    from couch_addon.core.motion_quality import transitions
+
+    ups = transitions(out["joints"][:, 0, 2], F.FPS)["stand_up"]
+    assert len(ups) == 1 and (ups[0][1] - ups[0][0]) / F.FPS >= 0.3
+
+
+def test_the_stand_up_track_follows_the_capture(chair_scene) -> None:
+    """The root stays on the seat while the trunk leans forward, then moves over the feet; the
+    track labels the rise as sitting until stood (what the capture's labels do)."""
+    from couch_addon.core.rollout import STAND_ROOT_START
+
+    chair, field, body, pose, goal = chair_scene
+    tr = plan_track(make_scene(field, pose, goal), body, _start(pose, (0.4, -3.0)), 0.0, 500, stand_up=True)
+    a, b = tr.stand_start, tr.stood
+    still = np.linalg.norm(tr.xy[a:a + STAND_ROOT_START - 1] - tr.xy[a - 1], axis=-1)
+    assert still.max() < 1e-9
+    assert np.linalg.norm(tr.xy[b] - tr.xy[a - 1]) > 0.3
+    assert tr.action[a:b - 6, 2].min() > 0.99            # sit (the 11-frame label smoothing at the end)
