@@ -682,9 +682,8 @@ class COUCH_OT_bake(_Operator):
         seconds = time.perf_counter() - t0
         self.report({"INFO"}, f"Baked {len(pelvis)} frames in {seconds:.1f} s onto '{arm.name}' "
                               f"(action '{action.name}', frames {first}-{last} at {fps:g} fps{_keys_note([action])})")
-        seated = int(motion.events[1])
-        if seated < 0 or seated >= motion.frames:
-            need = (seated if seated >= 0 else motion.frames * 2) / motion.fps + 1.0
+        need = motion.seconds_to_sit()
+        if need is not None:
             self.report({"WARNING"}, f"{float(s.seconds):g} s is too short to sit down: the person only reaches "
                                      f"the seat after about {need - 1.0:.1f} s; set Duration to {math.ceil(need):d} s "
                                      "or more (or move the start closer).")

@@ -524,6 +524,14 @@ class Motion:
     def frames(self) -> int:
         return len(self.pelvis)
 
+    def seconds_to_sit(self, margin: float = 1.0) -> float | None:
+        """None when the clip reaches the seat; else the duration it needs to (the track's seated
+        frame plus `margin` s seated), so a bake too short to sit can say how long to make it."""
+        seated = int(self.events[1])
+        if 0 <= seated < self.frames:
+            return None
+        return (seated if seated >= 0 else 2 * self.frames) / self.fps + margin
+
 
 def make_scene(field: MeshField, chair_pose: np.ndarray, goal_pos: np.ndarray,
                contacts: np.ndarray | None = None, bounds: np.ndarray | None = None) -> Scene:

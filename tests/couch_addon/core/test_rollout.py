@@ -219,3 +219,34 @@ def test_the_stand_up_track_follows_the_capture(chair_scene) -> None:
     assert still.max() < 1e-9
     assert np.linalg.norm(tr.xy[b] - tr.xy[a - 1]) > 0.3
     assert tr.action[a:b - 6, 2].min() > 0.99            # sit (the 11-frame label smoothing at the end)
+
+
+def test_a_bake_too_short_to_sit_says_how_long_it_must_be(models, chair_scene) -> None:
+    """A 4 s bake from 3 m ends standing: `seconds_to_sit` gives the length that sits, and a bake of
+    that length is seated at its end (the operator's warning quotes this figure)."""
+    chair, field, body, pose, goal = chair_scene
+    start = _start(pose, (0.4, -3.0))
+    scene = make_scene(field, pose, goal)
+    yaw = float(yaw_of_direction(goal[:2] - start))
+    short = synthesize(models, body, scene, start, yaw, seconds=4.0, contact_lock=False)
+    need = short.seconds_to_sit()
+    assert need is not None and 5.0 < need < 12.0
+    assert short.pelvis[-1, 2] > goal[2] + 0.25                              # still standing
+    full = synthesize(models, body, scene, start, yaw, seconds=float(np.ceil(need)), contact_lock=False)
+    assert full.seconds_to_sit() is None
+    assert abs(full.pelvis[-1, 2] - goal[2]) < 0.06                          # seated at the end
+
+
+def test_a_start_exactly_in_front_turns_the_same_way_every_time(chair_scene) -> None:
+    """Issue 12: straight in front of the seat the final turn is a half turn either way; the track
+    must not flip between +180 and -180 degrees on rounding (nudged starts included)."""
+    chair, field, body, pose, goal = chair_scene
+    scene = make_scene(field, pose, goal)
+    turns = []
+    for dx in (0.0, 1e-9, -1e-9, 1e-6, -1e-6):
+        start = _start(pose, (dx, -3.0))
+        tr = plan_track(scene, body, start, float(yaw_of_direction(goal[:2] - start)), 300)
+        yaw = np.unwrap(tr.yaw)                       # the track holds 0 and 2 pi alike once seated
+        turns.append(float(yaw[tr.sit_start] - yaw[0]))
+    assert abs(abs(turns[0]) - np.pi) < 0.05
+    assert np.ptp(turns) < 1e-4 and min(turns) > 0, turns           # counter-clockwise, every time
