@@ -300,9 +300,10 @@ def write_report(out: Path, groups: dict[str, list[dict[str, Any]]], threshold: 
 
 
 def render_transitions(clips: list[dict[str, Any]], out_png: str | Path, n: int = 10) -> Path:
-    """Stick figures (side view in the body's own heading frame at the transition) of each clip's
-    first sit-down and stand-up, `n` frames from 0.3 s before to 0.3 s after, one row each, with
-    the pelvis path and the frame's largest body-core acceleration in the panel title."""
+    """Stick figures (side view in the body's own heading frame at the transition, with the chair's
+    section there where the clip has an "sdf") of each clip's first sit-down and stand-up, `n`
+    frames from 0.3 s before to 0.3 s after, one row each, with the pelvis path and the frame's
+    largest body-core acceleration in the panel title."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -327,10 +328,19 @@ def render_transitions(clips: list[dict[str, Any]], out_png: str | Path, n: int 
         seated = int(round(e if kind == "sit_down" else s))
         left = j[seated, 1] - j[seated, 2]
         fwd = np.array([left[1], -left[0]]) / max(np.linalg.norm(left[:2]), 1e-9)   # the hips' forward, seated
+        section = None
+        if c.get("sdf") is not None:    # the chair cut along the body's heading through the seated pelvis
+            gx, gz = np.meshgrid(np.linspace(-0.7, 0.7, 71), np.linspace(-0.05, 1.9, 98))
+            base = j[a, 0, :2] + ((j[seated, 0, :2] - j[a, 0, :2]) @ np.array([-fwd[1], fwd[0]])) * np.array(
+                [-fwd[1], fwd[0]])
+            pts = np.stack([base[0] + gx * fwd[0], base[1] + gx * fwd[1], gz], -1)
+            section = (gx, gz, c["sdf"](pts.reshape(-1, 3)).reshape(gx.shape))
         for k, ax in enumerate(axes[r]):
             ax.set_axis_off()
             if k >= len(frames):
                 continue
+            if section is not None:
+                ax.contourf(*section, levels=[-10.0, 0.0], colors=["0.85"])
             f = frames[k]
             x = (j[f, :, :2] - j[a, 0, :2]) @ fwd
             z = j[f, :, 2]
