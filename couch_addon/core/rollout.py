@@ -20,7 +20,7 @@ from . import features as F
 from . import sensors
 from .mesh_field import MeshField
 from .nets import Models
-from .path import plan_path, walk_track
+from .path import plan_path, turn_to, walk_track
 from .postprocess import contact_weights, lock_contacts
 from .procedural_chairs import chair_to_world, world_to_chair
 from .skeleton import (
@@ -53,6 +53,14 @@ IDLE_BEFORE = 0.5                             # s standing before walking off
 TURN_SECONDS = 1.3                            # the final turn / back-up to the stand point
 SEATED_SECONDS = 4.0                          # seated before standing up (when asked to)
 STAND_SECONDS = 1.2
+# The capture's stand-up root (median over 111 sequences): still for 11 frames after the stand
+# start (the trunk leans forward), forward onto the feet by frame 33.
+STAND_ROOT_START, STAND_ROOT_END = 11, 33
+WALK_PHASE_FADE = 8                           # frames: the walk cycle eases to its nearer end before the pause
+GOAL_BLEND = 10                               # frames: the goal moves from the seat to the walk's end
+CONTROL_FADE = 10                             # frames: the control signal eases out after the stand start
+CONTROL_FADE_DIST = 0.25                      # m: and in over this much of the approach inside CONTROL_RADIUS
+SIT_PAUSE = 4                                 # frames standing still between the turn and the sit-down
 LABEL_SMOOTH = 11                             # frames: the capture's soft action labels
 
 
@@ -119,7 +127,7 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     xy, yaw = [walk.xy], [walk.yaw]
     labels = [np.repeat([[1.0, 0.0, 0.0]], len(walk.xy), 0)]
     labels[0][walk.move_start:walk.move_end + 1] = [0.0, 1.0, 0.0]
-    sit_start = len(walk.xy) + 4
+    sit_start = len(walk.xy) + SIT_PAUSE
     seated = sit_start + int(round(SIT_SECONDS * F.FPS))
     n_pause = sit_start - len(walk.xy)
     xy.append(np.repeat(stand[None], n_pause, 0))
@@ -137,10 +145,13 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     if stand_up:
         stand_start = sit_start + len(t)
         n_rise = int(round(STAND_SECONDS * F.FPS))
-        u = smoothstep(np.arange(1, n_rise + 1) / n_rise)[:, None]
+        # The capture's stand-up: still "sit" until stood (its labels), the root forward over the
+        # feet along its median curve (the pelvis rising 3-4 frames behind it). Labelled "walk"
+        # and moving from the first frame, PoseNet stood up straight over the seat in 0.2 s.
+        u = smoothstep((np.arange(1, n_rise + 1) - STAND_ROOT_START) / (STAND_ROOT_END - STAND_ROOT_START))[:, None]
         xy.append(goal_c[:2] + u * (stand - goal_c[:2]))
         yaw.append(np.zeros(n_rise))
-        labels.append(np.repeat([[0.0, 1.0, 0.0]], n_rise, 0))
+        labels.append(np.repeat(SIT[None], n_rise, 0))
         stood = stand_start + n_rise
         side = 1.0 if start_c[0] >= goal_c[0] else -1.0     # leave towards the side it came from
         p1 = stand + np.array([0.0, -0.9])
@@ -171,9 +182,13 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     if stand_start is not None:
         end = chair_to_world(np.array([[leave_end[0], leave_end[1], 0.0]]), pose)[0]
         end[2] = body.standing_pelvis_height
-        goal_pos[stand_start:] = end
-        goal_yaw[stand_start:] = leave_yaw + pose[3]
-        goal_action[stand_start:] = [0.0, 1.0, 0.0]
+        # The goal hands over from the seat to the walk's end over GOAL_BLEND frames: switched in
+        # one frame, the head jerked (60-90 m/s²) at every stand start (issue 12).
+        w = smoothstep(np.arange(1, n - stand_start + 1) / (GOAL_BLEND + 1))[:, None]
+        goal_pos[stand_start:] += w * (end - goal_pos[stand_start:])
+        turn = turn_to(leave_yaw + pose[3], float(scene.goal_yaw)) - float(scene.goal_yaw)
+        goal_yaw[stand_start:] += w[:, 0] * turn
+        goal_action[stand_start:] += w * (np.array([0.0, 1.0, 0.0]) - goal_action[stand_start:])
     return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood)
 
 
@@ -218,10 +233,22 @@ def standing_state(body: Body, start: np.ndarray, yaw: float) -> State:
 
 
 def control_active(i: int, st: State, scene: Scene, track: Track) -> np.ndarray:
-    """(2,) which hands ControlNet drives at frame i: a contact, near the seat goal, before standing up."""
+    """(2,) which hands ControlNet drives at frame i: a contact, near the seat goal, before standing
+    up (and over the CONTROL_FADE frames the signal eases out, `control_weight`)."""
     near = np.linalg.norm((track.goal_pos[i] - st.root)[:2]) < F.CONTROL_RADIUS
-    seat_goal = track.stand_start is None or i < track.stand_start
+    seat_goal = track.stand_start is None or i < track.stand_start + CONTROL_FADE
     return ~np.isnan(scene.contacts[:, 0]) & near & seat_goal
+
+
+def control_weight(i: int, distance: float, track: Track) -> float:
+    """How much of the control signal PoseNet sees at frame i, the root `distance` m on the ground
+    from the goal: it eases in over CONTROL_FADE_DIST inside CONTROL_RADIUS and out over
+    CONTROL_FADE frames from the stand start. Switched on and off in one frame, the hands' signal
+    appearing or vanishing jerked the head by 60-90 m/s² (issue 12)."""
+    w = _clip((F.CONTROL_RADIUS - distance) / CONTROL_FADE_DIST, 0.0, 1.0)
+    if track.stand_start is not None and i >= track.stand_start:
+        w *= _clip(1.0 - (i - track.stand_start + 1) / (CONTROL_FADE + 1), 0.0, 1.0)
+    return w
 
 
 def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndarray,
@@ -239,6 +266,9 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         control = control if control is not None else st.control
         control = control if control is not None else np.zeros(F.CONTROL_SIZE)
         control = _anchor_control(_mask_control(control, active), st, scene, active)
+        if active.any():
+            dist = float(np.linalg.norm((track.goal_pos[i] - st.root)[:2]))
+            control = np.asarray(control, np.float64) * control_weight(i, dist, track)
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
     if st.net_j is not None:
         j_block = st.net_j
@@ -281,20 +311,43 @@ def _mask_control(control: np.ndarray, active: np.ndarray) -> np.ndarray:
     return out
 
 
+# The sit phase never moves faster than the capture's fastest transitions (its phase ramps run
+# 31-79 frames sitting down and 28-69 standing up, over the first 200 sequences): PoseNet's raw Phi
+# jumps (0.58 on the first sit-down frame after a walk, 1 -> 0.6 in two frames at the stand-up),
+# and the pose and the grounding follow the phase, so a jump there is a pop in the body.
+SIT_FASTEST_SECONDS = 1.0
+STAND_FASTEST_SECONDS = 0.9
+
+
 def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple[float, bool]:
     """Phi for frame i+1 and whether it is the sit phase. Walking: the network's cycle. Sitting
-    down: the network's, but never slower than the capture's median sit-down; seated: 1; standing
-    up: never slower than the stand-up's length back to 0."""
+    down: the network's, but never slower than the capture's median sit-down and never faster
+    than its fastest, from 0; seated: 1; standing up: the same two bounds back to 0. The capture's
+    phase is 0 while standing still before the sit-down; fed the walk cycle there (near 1, "seated"
+    in the sit phase's terms) PoseNet started lowering the body, and the sit phase's 0 then pulled
+    it back up (a pop), so the cycle fades to its nearer end over WALK_PHASE_FADE frames and the
+    pause is 0."""
     nxt = i + 1
     if track.stand_start is not None and nxt >= track.stand_start:
         if track.stood is not None and nxt >= track.stood:
             return _walk_phase(predicted), False
         clock = 1.0 - (nxt - track.stand_start) / (STAND_SECONDS * F.FPS)
-        return _clip(float(min(predicted[0], clock, st.phase)), 0.0, 1.0), True
+        prev = st.phase if st.sitting else 1.0
+        fastest = prev - 1.0 / (STAND_FASTEST_SECONDS * F.FPS)
+        return _clip(max(float(min(predicted[0], clock, prev)), fastest), 0.0, 1.0), True
     if nxt >= track.sit_start:
         clock = (nxt - track.sit_start) / (SIT_SECONDS * F.FPS)
-        return _clip(float(max(predicted[0], clock, st.phase if st.sitting else 0.0)), 0.0, 1.0), True
-    return _walk_phase(predicted), False
+        prev = st.phase if st.sitting else 0.0
+        fastest = prev + 1.0 / (SIT_FASTEST_SECONDS * F.FPS)
+        return _clip(min(float(max(predicted[0], clock, prev)), fastest), 0.0, 1.0), True
+    pause = track.sit_start - SIT_PAUSE
+    if nxt >= pause:
+        return 0.0, False
+    walk = _walk_phase(predicted)
+    if nxt >= pause - WALK_PHASE_FADE:
+        w = (nxt - pause + WALK_PHASE_FADE + 1) / (WALK_PHASE_FADE + 1)
+        return walk + ((1.0 - 1e-6 if walk >= 0.5 else 0.0) - walk) * w, False
+    return walk, False
 
 
 def _clip(v: float, lo: float, hi: float) -> float:
@@ -333,12 +386,16 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track)
     # Grounding: PoseNet's pelvis height drifts down when it is fed its own J (the whole body sinks
     # 5-7 cm into the floor within a second of walking); standing and walking, the lower foot is on
-    # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting.
-    # The corrected J is what is fed back, so the drift does not accumulate.
+    # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting:
+    # there the pelvis is lifted (never lowered) to the seat goal by the sit phase's share (seated,
+    # PoseNet's pelvis sat up to 4.6 cm below it on the report's scenes, issue 12: the seat
+    # sinking). The corrected J is what is fed back, so the drift does not accumulate.
     net_j = y[o.slice("J")].copy()
     glob, joints = forward_kinematics(local, pelvis, body.offsets)
     feet = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
     shift = (body.rest_joints[feet[0], 2] - joints[feet, 2].min()) * ((1.0 - phase) if sitting else 1.0)
+    if sitting:
+        shift = shift + phase * max(0.0, float(track.goal_pos[track.sit_start, 2]) - (joints[0, 2] + shift))
     joints = joints + np.array([0.0, 0.0, shift])          # FK commutes with moving the pelvis
     net_j.reshape(NUM_NET_JOINTS, 12)[:, 2] += shift
     return State(joints, glob[:NUM_NET_JOINTS], st.joints, root, yaw, phase, sitting, st.history_hand_phase,
@@ -466,6 +523,14 @@ class Motion:
     @property
     def frames(self) -> int:
         return len(self.pelvis)
+
+    def seconds_to_sit(self, margin: float = 1.0) -> float | None:
+        """None when the clip reaches the seat; else the duration it needs to (the track's seated
+        frame plus `margin` s seated), so a bake too short to sit can say how long to make it."""
+        seated = int(self.events[1])
+        if 0 <= seated < self.frames:
+            return None
+        return (seated if seated >= 0 else 2 * self.frames) / self.fps + margin
 
 
 def make_scene(field: MeshField, chair_pose: np.ndarray, goal_pos: np.ndarray,
