@@ -25,7 +25,9 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
   even when the shifted palm reaches it), so `control_response_hold` gives the same slope from
   the palms' mean positions over the frames PoseNet labels the hand in contact;
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
-  distance from each sample to the closest ground-truth contact pair of that seat;
+  distance from each sample to the closest ground-truth contact pair of that seat, beside the
+  same figure for each ground-truth pair against the seat's other pairs (leave one out: the floor
+  a sampler of the true distribution would reach with this few pairs per seat);
 - lock-added lean: per clip, the most trunk lean (pelvis->neck from vertical) the contact lock adds
   to the raw motion on the frames it acts on; the largest and the mean over clips.
 Writes report.md, metrics.json, ap_curve.png into --out.
@@ -248,18 +250,31 @@ def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, 
             key = (str(seq["chair_id"]), round(float(seat[0]), 1))
             gt.setdefault(key, []).append(pts.reshape(-1))
             seats.setdefault(key, seat)
-    gt_spreads, mins = [], []
+    gt_spreads, mins, gt_mins = [], [], []
     for (cid, seat_x), pairs in gt.items():
         p = np.array(pairs)
         if len(p) > 1:
             gt_spreads.append(metrics.mean_pairwise_distance(p) * 100)
+            gt_mins += leave_one_out_min_dist(p)
         chair = chair_by_id(cid)
         v, f, _ = chair.mesh()
         s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed, seat=seats[(cid, seat_x)])
         for sample in s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6):
             mins.append(np.linalg.norm(p - sample, axis=-1).min() / np.sqrt(2) * 100)  # per-hand RMS
     return {"contactnet_apd_cm": float(np.mean(spreads)), "gt_contact_apd_cm": float(np.mean(gt_spreads)),
-            "contactnet_min_dist_cm": float(np.mean(mins))}
+            "contactnet_min_dist_cm": float(np.mean(mins)),
+            "gt_contact_min_dist_cm": float(np.mean(gt_mins)) if gt_mins else float("nan")}
+
+
+def leave_one_out_min_dist(pairs: np.ndarray) -> list[float]:
+    """Per ground-truth contact pair (N, 6) of one seat, the per-hand RMS distance (cm) to the
+    closest *other* pair: what `contactnet_min_dist_cm` would be for samples drawn from the
+    ground truth's own distribution, with this few pairs per seat."""
+    out = []
+    for i in range(len(pairs)):
+        others = np.delete(pairs, i, axis=0)
+        out.append(float(np.linalg.norm(others - pairs[i], axis=-1).min() / np.sqrt(2) * 100))
+    return out
 
 
 def gt_figures(seqs: list[dict[str, Any]], rng: np.random.Generator) -> dict[str, Any]:
@@ -423,7 +438,8 @@ def report_md(m: dict[str, Any]) -> str:
         "", "## ContactNet", "",
         f"APD of 10 samples on 200 unseen chairs: {m['contactnet_apd_cm']:.1f} cm (ground-truth contacts on the "
         f"held-out chairs: {m['gt_contact_apd_cm']:.1f} cm); mean distance from a sample to the closest "
-        f"ground-truth contact pair: {m['contactnet_min_dist_cm']:.1f} cm per hand.", "",
+        f"ground-truth contact pair: {m['contactnet_min_dist_cm']:.1f} cm per hand (a ground-truth pair to the "
+        f"closest other pair of its seat: {m.get('gt_contact_min_dist_cm', float('nan')):.1f} cm).", "",
         "Definitions: see the docstring of `model_export/evaluation/evaluate.py`.", "",
     ]
     if "motion_quality" in m:

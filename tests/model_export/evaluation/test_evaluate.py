@@ -15,7 +15,7 @@ from couch_addon.core.styles import load_style_offsets
 from model_export.data.capture_format import read_index
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
-from model_export.evaluation.evaluate import evaluate, hold_position, lock_added_lean
+from model_export.evaluation.evaluate import evaluate, hold_position, leave_one_out_min_dist, lock_added_lean
 from model_export.training.dataset import sequence_features
 from model_export.training.styles import main as styles_main
 
@@ -54,6 +54,15 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
     assert "AP@5" in report and "No baseline model file" in report
     assert 0.0 <= m["lock_added_lean_deg_mean"] <= m["lock_added_lean_deg_max"] < 90.0
     assert "Trunk lean the contact lock adds" in report
+
+
+def test_leave_one_out_min_dist_is_per_hand_rms_to_the_nearest_other_pair() -> None:
+    pairs = np.zeros((3, 6))
+    pairs[1, 0] = 0.10                     # left hand 10 cm off: per-hand RMS 10 / sqrt(2) cm
+    pairs[2, :] = 1.0
+    d = leave_one_out_min_dist(pairs)
+    assert d[0] == pytest.approx(10 / np.sqrt(2)) and d[1] == pytest.approx(10 / np.sqrt(2))
+    assert d[2] == pytest.approx(np.linalg.norm(np.ones(6) - pairs[1]) / np.sqrt(2) * 100)
 
 
 def test_hold_position_is_the_mean_palm_while_labelled_in_contact() -> None:
