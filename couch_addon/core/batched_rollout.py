@@ -133,6 +133,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     use_control = not baseline and models.controlnet is not None
     if (models.posenet.i_slice, models.posenet.e_slice) != (_XI, _XE):
         raise ValueError(f"{models.path}: PoseNet's sensor ranges differ from the feature layout's I and E")
+    posenet_rest = _posenet_rest(models)
     total = int(frame_l.max())
     contacts = np.stack([s.contacts for s in scenes])            # (N, 2, 3), NaN rows: no contact
     contacts0 = np.nan_to_num(contacts)
@@ -220,8 +221,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         history[rows, :-1] = history[rows, 1:]
         history[rows, -1] = new_phase
         # --- X_i (rollout.posenet_input): the track's parts precomputed, then J, Phi and C
-        x = np.zeros((a, _IN.size))                            # the sensors' entries: in scene_code
-        x[:, :_XI.start] = x_static[:, k]
+        x = x_static[:, k].copy()                              # X before the sensors (in scene_code)
         if baseline:
             rel = np.swapaxes(rot_i, -1, -2) @ np.swapaxes(hands - contacts0[rows], -1, -2)
             x[:, _XC] = F.baseline_control(np.swapaxes(rel, -1, -2), active)
@@ -235,10 +235,9 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         ph = phase[rows]                                          # F.phase_block, written in place
         ang = 2 * np.pi * ph
         x[:, _XPHI.start], x[:, _XPHI.start + 1], x[:, _XPHI.start + 2] = ph, np.sin(ang), np.cos(ang)
-        dyn = x[:, :_XI.start]                                    # rollout.clip_to_data
-        np.maximum(dyn, x_lo[:_XI.start], out=dyn)
-        np.minimum(dyn, x_hi[:_XI.start], out=dyn)
-        y = models.posenet(x, scene=scene_code[:, k])
+        np.maximum(x, x_lo[:_XI.start], out=x)                    # rollout.clip_to_data
+        np.minimum(x, x_hi[:_XI.start], out=x)
+        y = posenet_rest(x, scene_code[:, k])
         y[:, _PELVIS_XY] = 0.0                                   # rollout.pelvis_on_root
         # --- to frame i+1 (rollout.apply_output)
         n_root, rot = per_frame.root[rows, i + 1], per_frame.rot[rows, i + 1]
@@ -274,6 +273,22 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     for o, t in zip(out, tracks, strict=True):
         o["events"] = np.array([t.sit_start, t.seated, t.stand_start or -1, t.stood or -1])
     return out
+
+
+def _posenet_rest(models: Models) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """PoseNet on X's entries before the sensors (A, 518) and the sensors' code: `forward_rest`
+    where the gating reads no sensor, else the full call with the sensors' entries zero (the same
+    numbers either way; `nets.PoseNetRuntime.__call__`)."""
+    net = models.posenet
+    try:
+        net.forward_rest(np.zeros((1, _XI.start)), np.zeros((1, net.scene_size), np.float32))
+        return net.forward_rest
+    except ValueError:
+        def full(x: np.ndarray, scene: np.ndarray) -> np.ndarray:
+            xf = np.zeros((len(x), _IN.size))
+            xf[:, :_XI.start] = x
+            return net(xf, scene=scene)
+        return full
 
 
 @dataclass
@@ -347,11 +362,12 @@ def _static_inputs(models: Models, tr: _Tracks, scenes: list[Scene], groups: lis
             pose_rows = np.concatenate([p_root.reshape(a, m, 3)[ids].reshape(-1, 3),
                                         p_yaw.reshape(a, m)[ids].reshape(-1, 1)], 1)
             distinct, back = np.unique(pose_rows, axis=0, return_inverse=True)
-            sensed = np.zeros((len(distinct), _IN.size))
-            sensed[:, _XI], sensed[:, _XE] = sensors.sense(sc.field, sc.bounds, sc.chair_pose, distinct[:, :3],
+            sensed = np.empty((len(distinct), _IN.size - _XI.start))       # X's tail: I then E
+            ni = _XI.stop - _XI.start
+            sensed[:, :ni], sensed[:, ni:] = sensors.sense(sc.field, sc.bounds, sc.chair_pose, distinct[:, :3],
                                                            distinct[:, 3])
-            np.clip(sensed, x_lo, x_hi, out=sensed)
-            code = models.posenet.encode_scene(sensed)
+            np.clip(sensed, x_lo[_XI.start:], x_hi[_XI.start:], out=sensed)
+            code = models.posenet.encode_sensors(sensed)
             scene_code[ids] = code[back.reshape(-1)].reshape(len(ids), m, -1)
     return x, scene_code
 

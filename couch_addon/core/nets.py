@@ -110,6 +110,10 @@ class PoseNetRuntime:
         contiguous = rest == list(range(rest[0], rest[-1] + 1)) if rest else True
         self.rest: slice | np.ndarray = slice(rest[0], rest[-1] + 1) if rest and contiguous else np.asarray(rest)
         self.gating_index = np.asarray(config["gating_indices"], dtype=np.intp)
+        # Where the gating inputs sit among the pass-through entries (None: some are sensors).
+        pos = {k: j for j, k in enumerate(rest)}
+        self._gate_in_rest = (np.array([pos[int(k)] for k in self.gating_index], np.intp)
+                              if all(int(k) in pos for k in self.gating_index) else None)
         c = config
         self.gating = _linears(w, "gating", [len(self.gating_index), *c["gating_hidden"], c["num_experts"]])
         self.i_encoder = _linears(w, "i_encoder", [i1 - i0, *c["i_encoder"]])
@@ -126,7 +130,10 @@ class PoseNetRuntime:
 
     def gate(self, xn: np.ndarray) -> np.ndarray:
         """Expert weights α (B, K) from a normalised input."""
-        logits = _mlp(xn[:, self.gating_index], self.gating, final_elu=False)
+        return self._softmax(_mlp(xn[:, self.gating_index], self.gating, final_elu=False))
+
+    @staticmethod
+    def _softmax(logits: np.ndarray) -> np.ndarray:
         logits -= logits.max(axis=1, keepdims=True)
         np.exp(logits, out=logits)
         logits /= logits.sum(axis=1, keepdims=True)
@@ -139,15 +146,30 @@ class PoseNetRuntime:
         sensors of many frames at once (their I and E follow from the track), and a seated root's
         once."""
         x = np.asarray(x_raw, dtype=_F32).reshape(-1, self.input_size)
+        return self._encode(x[:, self.i_slice], x[:, self.e_slice])
+
+    def encode_sensors(self, sensors_raw: Any) -> np.ndarray:
+        """`encode_scene` of rows holding only the sensors, (B, I + E) raw (X's tail when I is
+        followed by E, as in the shipped layout): the same numbers, without the rest of X."""
+        if self.i_slice.stop != self.e_slice.start:
+            raise ValueError("encode_sensors needs PoseNet's I block followed by its E block")
+        x = np.asarray(sensors_raw, dtype=_F32)
+        ni = self.i_slice.stop - self.i_slice.start
+        x = x.reshape(-1, ni + self.e_slice.stop - self.e_slice.start)
+        return self._encode(x[:, :ni], x[:, ni:])
+
+    def _encode(self, xi_raw: np.ndarray, xe_raw: np.ndarray) -> np.ndarray:
         n = self.norm
-        out = []
-        for s in range(0, len(x), ROWS_BY_GEMV):                # row-exact: one gemv per row
-            xs = x[s:s + ROWS_BY_GEMV]
-            xi = (xs[:, self.i_slice] - n.x_mean[self.i_slice]) * n.x_inv_std[self.i_slice]
-            xe = (xs[:, self.e_slice] - n.x_mean[self.e_slice]) * n.x_inv_std[self.e_slice]
-            out.append(np.concatenate([_mlp(xi, self.i_encoder, final_elu=True),
-                                       _mlp(xe, self.e_encoder, final_elu=True)], axis=1))
-        return np.concatenate(out) if out else np.zeros((0, self.scene_size), _F32)
+        mi, si = n.x_mean[self.i_slice], n.x_inv_std[self.i_slice]
+        me, se = n.x_mean[self.e_slice], n.x_inv_std[self.e_slice]
+        out = np.empty((len(xi_raw), self.scene_size), _F32)
+        ni = self.i_encoder[-1][0].shape[1]
+        for s in range(0, len(xi_raw), ROWS_BY_GEMV):                # row-exact: one gemv per row
+            xi = (xi_raw[s:s + ROWS_BY_GEMV] - mi) * si
+            xe = (xe_raw[s:s + ROWS_BY_GEMV] - me) * se
+            out[s:s + ROWS_BY_GEMV, :ni] = _mlp(xi, self.i_encoder, final_elu=True)
+            out[s:s + ROWS_BY_GEMV, ni:] = _mlp(xe, self.e_encoder, final_elu=True)
+        return out
 
     @property
     def scene_size(self) -> int:
@@ -161,12 +183,35 @@ class PoseNetRuntime:
             xn = (x - n.x_mean) * n.x_inv_std
             scene = np.concatenate([_mlp(xn[:, self.i_slice], self.i_encoder, final_elu=True),
                                     _mlp(xn[:, self.e_slice], self.e_encoder, final_elu=True)], axis=1)
+            y = self._experts(xn[:, self.rest], self.gate(xn), scene)
+        elif self._gate_in_rest is not None:
+            y = self.forward_rest(x[:, self.rest], scene)
         else:
             rest = self.rest
             xn = np.zeros_like(x)
             xn[:, rest] = (x[:, rest] - n.x_mean[rest]) * n.x_inv_std[rest]
-        alpha = self.gate(xn)
-        h = np.concatenate([xn[:, self.rest], np.asarray(scene, _F32).reshape(len(x), -1)], axis=1)
+            y = self._experts(xn[:, rest], self.gate(xn), scene)
+        return y[0] if single else y
+
+    @property
+    def rest_size(self) -> int:
+        """How many of X's entries are not sensors (I, E): what `forward_rest` reads."""
+        return self.input_size - (self.i_slice.stop - self.i_slice.start) - (self.e_slice.stop - self.e_slice.start)
+
+    def forward_rest(self, x_rest: Any, scene: np.ndarray) -> np.ndarray:
+        """`__call__(x, scene)` (B rows) from X's entries other than the sensors, (B, rest_size) raw
+        in X's order, and their `encode_scene`: the same numbers, without building the sensors' part
+        of X (the rollout's inputs per frame). Needs the gating inputs among those entries."""
+        if self._gate_in_rest is None:
+            raise ValueError("forward_rest needs PoseNet's gating inputs outside I and E")
+        n, rest = self.norm, self.rest
+        x = np.asarray(x_rest, dtype=_F32).reshape(-1, self.rest_size)
+        xr = (x - n.x_mean[rest]) * n.x_inv_std[rest]
+        return self._experts(xr, self._softmax(_mlp(xr[:, self._gate_in_rest], self.gating, final_elu=False)), scene)
+
+    def _experts(self, xr: np.ndarray, alpha: np.ndarray, scene: np.ndarray) -> np.ndarray:
+        """The expert layers on the normalised pass-through entries and the scene code -> y raw."""
+        h = np.concatenate([xr, np.asarray(scene, _F32).reshape(len(xr), -1)], axis=1)
         b = len(h)
         for k, (wt, bias, n_out) in enumerate(self.experts):
             y = _matmul(h, wt).reshape(b, self.num_experts, n_out)
@@ -174,8 +219,8 @@ class PoseNetRuntime:
             h += _matmul(alpha, bias)
             if k < len(self.experts) - 1:
                 h = _elu(h)
-        y = h * n.y_std + n.y_mean
-        return y[0] if single else y
+        n = self.norm
+        return h * n.y_std + n.y_mean
 
 
 class ControlState(NamedTuple):

@@ -113,6 +113,9 @@ def test_networks_are_row_exact_and_conversions_unchanged(setup) -> None:
     code = p.encode_scene(many)
     assert np.array_equal(p(many[:9], scene=code[:9]), batch)
     assert all(np.array_equal(p(many[k], scene=code[k]), batch[k % 9]) for k in (0, 40, 44))
+    # The rollout's entry points: the sensors' columns alone, and X without its sensors' part.
+    assert np.array_equal(p.encode_sensors(many[:, p.i_slice.start:]), code)
+    assert np.array_equal(p.forward_rest(x[:, :p.rest_size].astype(np.float64), code[:9]), batch)
     xc = rng.normal(size=(5, c.input_size)).astype(np.float32)
     yc, _ = c.step(xc, c.init_state(5))
     assert all(np.array_equal(yc[k], c.step(xc[k], c.init_state(1))[0]) for k in range(5))
