@@ -353,8 +353,8 @@ def load_models(path: str | Path) -> Models:
         nets: dict[str, Any] = {}
         for net in (str(n) for n in data["networks"]):
             prefix = f"weights/{net}/"
-            w = {k[len(prefix):]: data[k].astype(_F32) for k in data if k.startswith(prefix)}
-            norm = {k: data[f"norm/{net}/{k}"].astype(_F32) for k in ("x_mean", "x_std", "y_mean", "y_std")}
+            w = {k[len(prefix):]: data[k].astype(_F32, copy=False) for k in data if k.startswith(prefix)}
+            norm = {k: data[f"norm/{net}/{k}"].astype(_F32, copy=False) for k in ("x_mean", "x_std", "y_mean", "y_std")}
             nets[net] = _RUNTIMES[net](json.loads(str(data[f"config/{net}"])), w, norm)
         config = json.loads(str(data["config/export"]))
     except (KeyError, ValueError, IndexError) as e:

@@ -27,6 +27,9 @@ Prints ``name: value`` lines:
   start and a body added: nothing has loaded the model file or built the chair's field yet), so
   model load, field build and first-call costs are in it (run by ``--cold-child`` in a child
   process; on the direct path, the first of the direct bakes). ``bake_path`` says which path ran.
+- ``*_cpu_seconds`` and ``variants8_ratio_cpu``: the same runs' CPU time (`time.process_time`) of
+  this process (for the cold bake, of the child): on a machine shared with other jobs the wall time
+  also holds the time the process waited for a core, the CPU time does not.
 
 One thread: OMP/OpenBLAS/MKL are limited to one thread through their environment variables,
 set here before numpy is imported (so run this as its own process, as above).
@@ -99,15 +102,17 @@ def bench_variants(models: Models, body: object, field: MeshField, chair: Chair,
     goal = _seat_goal(chair, body.height)
     scenes = [make_scene(field, POSE, goal, c) for c in contacts]
     starts = START[None] + np.array([[0.25 * (k - n / 2), 0.0] for k in range(n)])
-    single = variants = float("inf")
+    single = variants = single_cpu = variants_cpu = float("inf")
     for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         synthesize(models, body, scenes[0], starts[0], START_YAW, seconds=seconds, contact_lock=False)
-        single = min(single, time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        single, single_cpu = min(single, time.perf_counter() - t0), min(single_cpu, time.process_time() - c0)
+        t0, c0 = time.perf_counter(), time.process_time()
         synthesize_variants(models, body, scenes, starts, START_YAW, seconds=seconds, contact_lock=False)
-        variants = min(variants, time.perf_counter() - t0)
-    return {f"variants{n}_seconds": variants, "single16_seconds": single, f"variants{n}_ratio": variants / single}
+        variants, variants_cpu = min(variants, time.perf_counter() - t0), min(variants_cpu, time.process_time() - c0)
+    return {f"variants{n}_seconds": variants, "single16_seconds": single, f"variants{n}_ratio": variants / single,
+            f"variants{n}_cpu_seconds": variants_cpu, "single16_cpu_seconds": single_cpu,
+            f"variants{n}_ratio_cpu": variants_cpu / single_cpu}
 
 
 # ---------------------------------------------------------------- inside Blender
@@ -166,7 +171,10 @@ def bench_blender(chair_id: str, seconds: float, repeats: int, model: Path) -> d
     scale = 16.0 / seconds
     out: dict[str, float | str] = {"bake_16s_seconds": min(times[1:]) * scale, "bake_path": path}
     # Cold: a fresh process through the operators; on the direct path, this process's first bake.
-    out["bake_16s_cold_seconds"] = bench_blender_cold(chair_id, seconds) if path == "operators" else times[0] * scale
+    if path == "operators":
+        out["bake_16s_cold_seconds"], out["bake_16s_cold_cpu_seconds"] = bench_blender_cold(chair_id, seconds)
+    else:
+        out["bake_16s_cold_seconds"] = times[0] * scale
     return out
 
 
@@ -184,21 +192,22 @@ def cold_child(chair_id: str, seconds: float) -> None:
     build_demo_scene(chair_id=chair_id, contacts=False)
     s = bpy.context.scene.couch
     s.seconds, s.contact_sample = seconds, 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if bpy.ops.couch.sample_contacts() != {"FINISHED"} or bpy.ops.couch.bake() != {"FINISHED"}:
         raise RuntimeError("bpy.ops.couch.sample_contacts / bake did not finish (see the report above)")
-    print(f"{COLD_PREFIX}{time.perf_counter() - t0:.6f}", flush=True)
+    print(f"{COLD_PREFIX}{time.perf_counter() - t0:.6f} {time.process_time() - c0:.6f}", flush=True)
 
 
-def bench_blender_cold(chair_id: str, seconds: float) -> float:
-    """bake_16s_cold_seconds: `cold_child` in a fresh interpreter (one thread, as this one)."""
+def bench_blender_cold(chair_id: str, seconds: float) -> tuple[float, float]:
+    """bake_16s_cold_seconds and its CPU time: `cold_child` in a fresh interpreter (one thread, as this one)."""
     cmd = [sys.executable, "-m", "model_export.evaluation.bench", "--cold-child", "--chair", chair_id,
            "--seconds", str(seconds)]
     done = subprocess.run(cmd, capture_output=True, text=True, check=False, cwd=ROOT, env=dict(os.environ))
     lines = [ln for ln in done.stdout.splitlines() if ln.startswith(COLD_PREFIX)]
     if done.returncode != 0 or not lines:
         raise RuntimeError(f"the cold bake child failed ({done.returncode}): {done.stderr[-2000:]}")
-    return float(lines[-1][len(COLD_PREFIX):]) * 16.0 / seconds
+    wall, cpu = (float(v) for v in lines[-1][len(COLD_PREFIX):].split())
+    return wall * 16.0 / seconds, cpu * 16.0 / seconds
 
 
 def main(argv: list[str] | None = None) -> None:
