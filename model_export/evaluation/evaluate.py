@@ -23,7 +23,8 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
   biased low where the unshifted palm passes near the shifted contact on its way (a hand coming
   down onto its contact passes 5 cm from a contact raised by 10 cm: such a shift scores about 0
   even when the shifted palm reaches it), so `control_response_hold` gives the same slope from
-  the palms' mean positions over the frames PoseNet labels the hand in contact;
+  the frames where the unshifted palm holds its contact (within 5 cm): the shifted run's palm
+  there minus the unshifted one's, averaged, projected on the shift (0 ignores, 1 follows);
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
   distance from each sample to the closest ground-truth contact pair of that seat, beside the
   same figure for each ground-truth pair against the seat's other pairs (leave one out: the floor
@@ -171,13 +172,11 @@ def lock_added_lean(raw: np.ndarray, locked: np.ndarray, weights: np.ndarray) ->
 CONTROL_SHIFT = 0.10  # m
 
 
-def palm_track(models: Models, sc: dict[str, Any], field: MeshField, contacts: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Raw palms (T, 2, 3) and PoseNet's hand-contact labels (T, 2) of one test scene rolled out
-    with the given contacts (chair frame)."""
+def palm_track(models: Models, sc: dict[str, Any], field: MeshField, contacts: np.ndarray) -> np.ndarray:
+    """(T, 2, 3) raw palms of one test scene rolled out with the given contacts (chair frame)."""
     scene = make_scene(field, np.zeros(4), sc["goal"], contacts, sc["chair"].bounds())
     out = rollout(models, sc["body"], scene, sc["start"], sc["yaw"], int(SECONDS * F.FPS))
-    return out["joints"][:, [22, 23]], out["labels"][:, 3:5]
+    return out["joints"][:, [22, 23]]
 
 
 def closest_approach(palms: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -185,14 +184,16 @@ def closest_approach(palms: np.ndarray, target: np.ndarray) -> np.ndarray:
     return palms[np.argmin(np.linalg.norm(palms - target, axis=-1))]
 
 
+HOLD_RADIUS = 0.05    # m: the unshifted palm this close to its contact holds it
 HOLD_MIN_FRAMES = 5
 
 
-def hold_position(palms: np.ndarray, labels: np.ndarray) -> np.ndarray | None:
-    """The mean palm (3,) over the frames PoseNet labels it in contact (> 0.5, as the lock reads
-    them; ours and the baseline alike); None if it never is."""
-    held = labels > 0.5
-    return palms[held].mean(0) if held.sum() >= HOLD_MIN_FRAMES else None
+def hold_frames(palms: np.ndarray, contact: np.ndarray) -> np.ndarray | None:
+    """Frames (indices) where the unshifted run's palm (T, 3) holds its contact (within
+    HOLD_RADIUS); None if it never does for HOLD_MIN_FRAMES. Chosen on the unshifted run only and
+    used for both runs, so a hand that ignores its contact scores exactly 0."""
+    held = np.flatnonzero(np.linalg.norm(palms - contact, axis=-1) < HOLD_RADIUS)
+    return held if len(held) >= HOLD_MIN_FRAMES else None
 
 
 def control_response(models: Models, test: list[dict[str, Any]], fields: dict[str, MeshField],
@@ -205,21 +206,21 @@ def control_response(models: Models, test: list[dict[str, Any]], fields: dict[st
     for sc in with_contacts:
         field = fields[sc["chair"].chair_id]
         hands = np.flatnonzero(~np.isnan(sc["contacts"][:, 0]))
-        base, base_label = palm_track(models, sc, field, sc["contacts"])
+        base = palm_track(models, sc, field, sc["contacts"])
         for axis, name in enumerate("xyz"):
             for sign in (1.0, -1.0):
                 delta = np.zeros(3)
                 delta[axis] = sign * shift
                 moved = sc["contacts"].copy()
                 moved[hands] += delta
-                shifted, shifted_label = palm_track(models, sc, field, moved)
+                shifted = palm_track(models, sc, field, moved)
                 for h in hands:
                     gain = closest_approach(shifted[:, h], moved[h]) - closest_approach(base[:, h], moved[h])
                     per_axis[name].append(float(gain @ delta / shift ** 2))
-                    a = hold_position(base[:, h], base_label[:, h])
-                    b = hold_position(shifted[:, h], shifted_label[:, h])
-                    if a is not None and b is not None:
-                        hold.append(float((b - a) @ delta / shift ** 2))
+                    held = hold_frames(base[:, h], sc["contacts"][h])
+                    if held is not None:
+                        gain = (shifted[held, h] - base[held, h]).mean(0)
+                        hold.append(float(gain @ delta / shift ** 2))
     allv = [v for vs in per_axis.values() for v in vs]
     return {"control_response": float(np.mean(allv)) if allv else float("nan"),
             **{f"control_response_{k}": float(np.mean(v)) if v else float("nan") for k, v in per_axis.items()},
@@ -423,7 +424,7 @@ def report_md(m: dict[str, Any]) -> str:
         f"z {m['control_response_z']:.2f}; 0 = ignores the contact, 1 = follows it)"
         + (f"; baseline {m['baseline_control_response']:.2f}." if m.get("baseline_control_response") is not None
            else "."), "",
-        f"Measured on the hold positions instead (the mean palm while PoseNet labels the hand in contact): "
+        f"Measured on the hold positions instead (the palm on the frames the unshifted palm holds its contact): "
         f"{m.get('control_response_hold', float('nan')):.2f}"
         + (f"; baseline {m['baseline_control_response_hold']:.2f}."
            if m.get("baseline_control_response_hold") is not None else "."), "",

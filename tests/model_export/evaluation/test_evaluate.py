@@ -15,7 +15,7 @@ from couch_addon.core.styles import load_style_offsets
 from model_export.data.capture_format import read_index
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
-from model_export.evaluation.evaluate import evaluate, hold_position, leave_one_out_min_dist, lock_added_lean
+from model_export.evaluation.evaluate import evaluate, hold_frames, leave_one_out_min_dist, lock_added_lean
 from model_export.training.dataset import sequence_features
 from model_export.training.styles import main as styles_main
 
@@ -65,15 +65,12 @@ def test_leave_one_out_min_dist_is_per_hand_rms_to_the_nearest_other_pair() -> N
     assert d[2] == pytest.approx(np.linalg.norm(np.ones(6) - pairs[1]) / np.sqrt(2) * 100)
 
 
-def test_hold_position_is_the_mean_palm_while_labelled_in_contact() -> None:
+def test_hold_frames_are_where_the_unshifted_palm_is_on_its_contact() -> None:
     palms = np.zeros((20, 3))
-    palms[:, 0] = np.arange(20) / 10.0
-    labels = np.zeros(20)
-    assert hold_position(palms, labels) is None
-    labels[10:16] = 0.9
-    assert np.allclose(hold_position(palms, labels), [1.25, 0.0, 0.0])
-    labels[10:16] = 0.4                                   # under 0.5: not a contact, as the lock reads it
-    assert hold_position(palms, labels) is None
+    palms[:, 0] = np.arange(20) / 10.0                    # passes x = 1.0 at frame 10
+    assert hold_frames(palms, np.array([1.0, 0.0, 0.0])) is None     # one frame within 5 cm
+    palms[8:16, 0] = 1.0
+    assert list(hold_frames(palms, np.array([1.0, 0.0, 0.02]))) == list(range(8, 16))
 
 
 def test_lock_added_lean_counts_only_frames_the_lock_acts_on() -> None:
