@@ -158,7 +158,6 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         ch, cc = cstate.h.copy(), cstate.c.copy()
     offsets = np.stack([b.offsets for b in body_l])
     floor_foot = np.array([b.rest_joints[_FEET[0], 2] for b in body_l])
-    seat_z = np.array([t.goal_pos[t.sit_start, 2] for t in tracks])       # the seated pelvis goal
     groups = _sensor_groups(scenes)
     clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
     x_lo, x_hi = _clip_bounds(models)
@@ -260,8 +259,6 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
                                                  out=(rec["glob_rot"][:, i], rec["joints"][:, i]) if direct else None)
         lift = np.where(sitting[rows], 1.0 - phase[rows], 1.0)
         shift = (floor_foot[rows] - j_new[:, _FEET, 2].min(1)) * lift
-        seat = phase[rows] * np.maximum(0.0, seat_z[rows] - (j_new[:, 0, 2] + shift))   # onto the seat, sitting
-        shift = np.where(sitting[rows], shift + seat, shift)
         j_new[..., 2] += shift[:, None]
         nj = y[:, _J]
         nj.reshape(a, NUM_NET_JOINTS, 12)[:, :, 2] += shift.astype(np.float32)[:, None]

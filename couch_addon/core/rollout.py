@@ -386,16 +386,12 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track)
     # Grounding: PoseNet's pelvis height drifts down when it is fed its own J (the whole body sinks
     # 5-7 cm into the floor within a second of walking); standing and walking, the lower foot is on
-    # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting:
-    # there the pelvis is lifted (never lowered) to the seat goal by the sit phase's share (seated,
-    # PoseNet's pelvis sat up to 4.6 cm below it on the report's scenes, issue 12: the seat
-    # sinking). The corrected J is what is fed back, so the drift does not accumulate.
+    # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting.
+    # The corrected J is what is fed back, so the drift does not accumulate.
     net_j = y[o.slice("J")].copy()
     glob, joints = forward_kinematics(local, pelvis, body.offsets)
     feet = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
     shift = (body.rest_joints[feet[0], 2] - joints[feet, 2].min()) * ((1.0 - phase) if sitting else 1.0)
-    if sitting:
-        shift = shift + phase * max(0.0, float(track.goal_pos[track.sit_start, 2]) - (joints[0, 2] + shift))
     joints = joints + np.array([0.0, 0.0, shift])          # FK commutes with moving the pelvis
     net_j.reshape(NUM_NET_JOINTS, 12)[:, 2] += shift
     return State(joints, glob[:NUM_NET_JOINTS], st.joints, root, yaw, phase, sitting, st.history_hand_phase,
