@@ -50,6 +50,14 @@ moves rigidly with one other control (found by posing the controls at random) ne
 and is solved for all frames at once. Controls that depend on no other (Rigify's `torso`) get
 location keys too; the rest rotation keys only.
 
+IK snap (Rigify). The IK controls get keys too, so that switching a limb's IK/FK to IK shows the same
+pose: `hand_ik`, `foot_ik` and `toe_ik` are targets like the FK controls (each keeps its rest relation
+to its `ORG-` bone, rotation and location keyed), and the poles (`upper_arm_ik_target`,
+`thigh_ik_target`, location keyed, `pole_vector` keyed on) sit off the elbow / knee on the side the
+FK limb bends to, as far as at rest. Wrists, ankles, toes and palms then match FK within a
+millimetre; elbows and knees within about 2.5 cm (the IK chain bends about its own hinge axis, the
+motion about any).
+
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
 `distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
@@ -229,7 +237,35 @@ def _rigid_parents(arm: bpy.types.Object, deps: dict[str, frozenset[str]], order
     return {c: (nearest[c], base[c]) for c in order if c in rigid}
 
 
-def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]]
+def _pole_targets(upper: np.ndarray, middle: np.ndarray, lower: np.ndarray, rest_upper: np.ndarray,
+                  rest_middle: np.ndarray, rest_lower: np.ndarray, rest_pole: np.ndarray) -> np.ndarray:
+    """Pose-space matrices (T, 4, 4) for an IK pole: off the middle joint's head, on the side the limb
+    bends to, as far as at rest (where Rigify puts it in the limb's plane), so an IK chain aimed at it
+    bends in the FK pose's plane. A limb almost straight has no plane: the rest pole offset turned
+    with the upper bone then."""
+    def plane_offset(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+        axis = c - a
+        axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+        off = (b - a) - np.sum((b - a) * axis, -1, keepdims=True) * axis
+        return off
+
+    rest_dir = rest_pole[:3, 3] - rest_middle[:3, 3]
+    distance = float(np.linalg.norm(rest_dir))
+    bend = plane_offset(upper[:, :3, 3], middle[:, :3, 3], lower[:, :3, 3])
+    turn = upper[:, :3, :3] @ rest_upper[:3, :3].T
+    fallback = turn @ rest_dir
+    size = np.linalg.norm(bend, axis=-1, keepdims=True)
+    rest_size = np.linalg.norm(plane_offset(rest_upper[:3, 3], rest_middle[:3, 3], rest_lower[:3, 3]))
+    straight = size < 0.05 * max(float(rest_size), 1e-3)
+    direction = np.where(straight, fallback / max(distance, 1e-9), bend / np.maximum(size, 1e-9))
+    out = np.tile(np.eye(4), (len(upper), 1, 1))
+    out[:, :3, :3] = turn @ rest_pole[:3, :3]
+    out[:, :3, 3] = middle[:, :3, 3] + distance * direction
+    return out
+
+
+def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]],
+                    located: set[str] | frozenset[str] = frozenset()
                     ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """Each control's basis rotation (T, 4) and, for the controls nothing keyed moves, location (T, 3)
     that put it on its pose-space target (T, 4, 4). Controls whose parent moves rigidly with one other
@@ -239,7 +275,8 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
     so it cannot override the pose being solved."""
     pose = arm.pose.bones
     for bone, prop, value in switches:
-        pose[bone][prop] = value
+        old = pose[bone].get(prop)
+        pose[bone][prop] = bool(value) if isinstance(old, bool) else value   # Rigify's pole_vector is a bool
     ad = arm.animation_data
     saved = (ad.action, ad.action_slot) if ad is not None else (None, None)
     if ad is not None and ad.action is not None:
@@ -275,7 +312,7 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
                 view_layer.update()
                 for c in group:
                     pose[c].matrix = Matrix(targets[c][t].tolist())
-                    if c not in roots:
+                    if c not in roots and c not in located:
                         pose[c].location = (0.0, 0.0, 0.0)
                     basis[c][t] = np.array(pose[c].matrix_basis)
     finally:
@@ -286,7 +323,7 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
     out: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
     for c in controls:
         out[c] = (matrix_to_quat(basis[c][:, :3, :3] / np.linalg.norm(basis[c][:, :3, :3], axis=1, keepdims=True)),
-                  basis[c][:, :3, 3].copy() if c in roots else None)
+                  basis[c][:, :3, 3].copy() if c in roots or c in located else None)
     return out
 
 
@@ -374,7 +411,9 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                 info: str = "", rest_fix: np.ndarray | None = None, interpolation: str = "LINEAR",
                 angle_tolerance: float = 0.0, distance_tolerance: float = 0.0,
                 controls: list[str | None] | tuple[str | None, ...] = (),
-                switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = ()) -> bpy.types.Action:
+                switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = (),
+                ik_controls: list[str | None] | tuple[str | None, ...] = (),
+                poles: list[str | None] | tuple[str | None, ...] = ()) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -385,7 +424,9 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     `interpolation` and the tolerances (radians, metres; 0: a key on every frame) as in `edit_curves`;
     the action's ``couch_keys`` holds (keys kept, keys of the full bake). `controls` (the FK control per
     joint, `find_rig(arm).controls`) and `switches` ((bone, property, FK value)): key those controls
-    instead of the mapped bones, with the switches keyed to FK (see the module docstring)."""
+    instead of the mapped bones, with the switches keyed to FK (see the module docstring). `ik_controls`
+    and `poles` (per joint, `find_rig(arm).ik_controls` / `poles`): IK controls keyed onto the same pose,
+    so switching to IK shows the baked motion ("IK snap", see the module docstring)."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
@@ -393,6 +434,7 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     if bone_names is None:
         rig = find_rig(arm)
         bone_names, rest_fix, controls, switches = rig.bone_names, rig.rest_fix, rig.controls, rig.switches
+        ik_controls, poles = rig.ik_controls, rig.poles
     names: list[str | None] = list(bone_names)
     names = (names + [None] * n_joints)[:n_joints]
     missing = [n for n in names if n is not None and n not in arm.data.bones]
@@ -437,10 +479,21 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
             m[:, k, :3, 3] = (m[:, a] @ np.linalg.inv(rest[a]) @ rest[k][:, 3])[:, :3]
         targets = {}
         for k, j in enumerate(present):
-            c = controls[j] if j < len(controls) else None
-            if c and c in arm.pose.bones:
-                targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
-        solved = _solve_controls(arm, targets, list(switches))
+            for table in (controls, ik_controls):
+                c = table[j] if j < len(table) else None
+                if c and c in arm.pose.bones:
+                    targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
+        located = {ik for ik in ik_controls if ik in targets}
+        for k, j in enumerate(present):
+            pole = poles[j] if j < len(poles) else None
+            if pole and pole in arm.pose.bones and 0 < j < len(JOINT_NAMES) - 2 and int(PARENTS[j]) in slot_of:
+                child = next((i for i in range(len(PARENTS)) if PARENTS[i] == j and i in slot_of), None)
+                if child is not None:
+                    targets[pole] = _pole_targets(m[:, slot_of[int(PARENTS[j])]], m[:, k], m[:, slot_of[child]],
+                                                  rest[slot_of[int(PARENTS[j])]], rest[k], rest[slot_of[child]],
+                                                  np.array(arm.data.bones[pole].matrix_local))
+                    located.add(pole)
+        solved = _solve_controls(arm, targets, list(switches), located)
         channels = [(c, _continuous(q), loc) for c, (q, loc) in solved.items()]
 
     action = bpy.data.actions.new(name)

@@ -670,7 +670,7 @@ class COUCH_OT_bake(_Operator):
             names = None
         else:
             names, rest_fix = list(info.bone_names), info.rest_fix
-            controls = {"controls": info.controls, "switches": info.switches}
+            controls = info.control_options()
         action = bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
                              name=f"COUCH_{chair.name}_{s.seed}", bone_names=names, rest_fix=rest_fix, **controls,
                              info=f"{chair.name}, seed {s.seed}, {s.style}, {float(s.seconds):g} s at {fps:g} fps"
@@ -793,7 +793,7 @@ class COUCH_OT_bake_variants(_Operator):
                 raise UserError(f"Variant {k} has non-finite poses: try another seed or start.")
         fps = scene_fps(scene)
         names, rest_fix = (None, None) if arm is None else (list(info.bone_names), info.rest_fix)
-        controls = {} if arm is None else {"controls": info.controls, "switches": info.switches}
+        controls = {} if arm is None else info.control_options()
         if arm is None:
             arm = _create_body(body.height, couch_collection(context))
         actions = []

@@ -37,6 +37,7 @@ stored `couch_body_height` (x the object scale) on the add-on's own rigs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import bpy
 import numpy as np
@@ -78,6 +79,15 @@ class RigInfo:
     palms: tuple[str | None, str | None] = (None, None)  # bones whose heads are the palms (other rigs)
     controls: tuple[str | None, ...] = ()  # the FK control an animator keys per joint (Rigify, Auto-Rig Pro)
     switches: tuple[tuple[str, str, float], ...] = ()   # (pose bone, property, value): IK/FK switches set to FK
+    ik_controls: tuple[str | None, ...] = ()  # the IK control placed on each joint's FK pose (Rigify)
+    poles: tuple[str | None, ...] = ()        # the IK pole placed off each middle joint's bend (Rigify)
+
+    def control_options(self) -> dict[str, Any]:
+        """The `bake_action` arguments that key this rig's controls (empty for rigs keyed directly)."""
+        if not self.controls:
+            return {}
+        return {"controls": self.controls, "switches": self.switches, "ik_controls": self.ik_controls,
+                "poles": self.poles}
 
 
 # ----------------------------------------------------------------------------------- the own rig
@@ -620,4 +630,5 @@ def _find_humanoid(arm: bpy.types.Object, mapping: dict[str, str] | None) -> Rig
     if controls and not any(controls[j] for j, n in enumerate(names) if n is not None):
         controls = ()
     return RigInfo(names, Body(offsets, height), auto_map.kind, "", scale, fix, palms, controls,
-                   tuple(auto_map.switches) if controls else ())
+                   tuple(auto_map.switches) if controls else (), tuple(auto_map.ik_controls) if controls else (),
+                   tuple(auto_map.poles) if controls else ())

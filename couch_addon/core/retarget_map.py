@@ -68,6 +68,14 @@ _RIGIFY_CONTROLS = {
         ("Hip", "thigh_fk"), ("Knee", "shin_fk"), ("Ankle", "foot_fk"), ("Foot", "toe_fk"))},
 }
 _RIGIFY_SWITCHES = tuple((f"{b}.{s}", "IK_FK", 1.0) for s in "LR" for b in ("upper_arm_parent", "thigh_parent"))
+# The IK controls placed like the FK ones (an IK/FK switch then shows the same pose), the pole per
+# limb's middle joint, and the switch that makes the IK chains follow their poles.
+_RIGIFY_IK = {f"{s}_{j}": f"{c}.{s}" for s in "LR" for j, c in (("Wrist", "hand_ik"), ("Ankle", "foot_ik"),
+                                                                   ("Foot", "toe_ik"))}
+_RIGIFY_POLES = {f"{s}_{j}": f"{c}.{s}" for s in "LR" for j, c in (("Elbow", "upper_arm_ik_target"),
+                                                                      ("Knee", "thigh_ik_target"))}
+_RIGIFY_POLE_SWITCHES = tuple((f"{b}.{s}", "pole_vector", 1.0) for s in "LR" for b in ("upper_arm_parent",
+                                                                                      "thigh_parent"))
 _ARP_CONTROLS = {
     "Pelvis": "c_root_master.x", "Spine1": "c_spine_01.x", "Spine2": "c_spine_02.x", "Spine3": "c_spine_03.x",
     "Neck": "c_neck.x", "Head": "c_head.x", **{f"{s.upper()}_{j}": f"{c}.{s}" for s in "lr" for j, c in (
@@ -99,6 +107,8 @@ class BoneMap:
     notes: list[str] = field(default_factory=list)
     controls: list[str | None] = field(default_factory=list)   # the FK control per joint (24) or empty
     switches: list[tuple[str, str, float]] = field(default_factory=list)   # (bone, property, FK value)
+    ik_controls: list[str | None] = field(default_factory=list)   # the IK control per joint (24) or empty
+    poles: list[str | None] = field(default_factory=list)         # the IK pole per middle joint (24) or empty
 
     def missing(self, required: Sequence[int] = tuple(range(NUM_NET_JOINTS))) -> list[str]:
         """The SMPL joints in `required` with no bone, described by role ("left thigh (L_Hip)")."""
@@ -197,7 +207,8 @@ def map_bones(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
         prefix = lambda n: None if n is None else f"ORG-{n}"   # noqa: E731
         return BoneMap([prefix(n) for n in m.joints], (prefix(m.palms[0]), prefix(m.palms[1])), "rigify",
                        controls=_controls(_RIGIFY_CONTROLS, have),
-                       switches=[sw for sw in _RIGIFY_SWITCHES if sw[0] in have])
+                       switches=[sw for sw in _RIGIFY_SWITCHES + _RIGIFY_POLE_SWITCHES if sw[0] in have],
+                       ik_controls=_controls(_RIGIFY_IK, have), poles=_controls(_RIGIFY_POLES, have))
     m = _map_plain(bones)
     if any(n.endswith(".x") for n in names):
         m.kind = "autorigpro"

@@ -91,9 +91,10 @@ def test_generated_rig_is_baked_onto_its_fk_controls(rigify: Any, variant: str) 
         assert rig.pose.bones[bone]["IK_FK"] == 0.0          # generated at IK: the bake switches it
     local, root = _test_motion()
     action = bake_action(rig, local, root, bone_names=info.bone_names, rest_fix=info.rest_fix,
-                         controls=info.controls, switches=info.switches)
+                         **info.control_options())
     keyed = {fc.data_path.split('"')[1] for fc in action_fcurves(action)}
-    assert keyed == {c for c in info.controls if c} | {b for b, _, _ in info.switches}, keyed
+    assert keyed == ({c for c in info.controls + info.ik_controls + info.poles if c}
+                     | {b for b, _, _ in info.switches}), keyed
     switch_curves = [fc for fc in action_fcurves(action) if fc.data_path.endswith('["IK_FK"]')]
     assert len(switch_curves) == 4 and all(fc.evaluate(3) == 1.0 for fc in switch_curves)
     bones = {j: _deform(n) for j, n in enumerate(info.bone_names) if n is not None}
@@ -145,7 +146,9 @@ def test_full_bake_on_rigify(rigify: Any, kind: str) -> None:
     assert bpy.ops.couch.bake() == {"FINISHED"}
     seconds = time.perf_counter() - t0
     kept, total = arm.animation_data.action["couch_keys"]
-    assert (kept < 0.5 * total) == (kind == "generated"), (kept, total)
+    # The IK controls' world-space locations (snapped onto the FK pose) keep more keys than the FK
+    # rotations: 52 % of all with them (measured), under half without.
+    assert (kept < 0.6 * total) == (kind == "generated"), (kept, total)
     info = find_rig(arm)
     rename = _deform if kind == "generated" else (lambda n: n)
     palms = (rename(info.palms[0]), rename(info.palms[1]))
@@ -157,3 +160,53 @@ def test_full_bake_on_rigify(rigify: Any, kind: str) -> None:
     # Planted feet: the issue's 2 cm/s on the full bake; the reduced one (each bone within 0.1 deg,
     # errors adding up along the leg) measured 2.3 cm/s with the shipped weights: bounded at 3.
     assert m["feet_speed"] < (0.03 if s.key_reduce else 0.02), m
+
+
+def _ends(arm: bpy.types.Object, names: list[str], frames: range) -> np.ndarray:
+    """World heads (F, n, 3) of bones `names` over `frames`."""
+    return np.array([_world_heads(arm, names, f) for f in frames])
+
+
+@pytest.mark.parametrize("variant", ["plain", "turned_scaled"])
+def test_ik_controls_snap_to_the_fk_bake(rigify: Any, variant: str) -> None:
+    """After a bake onto the FK controls, switching the limbs to IK shows the same pose: wrists,
+    ankles, toes and palms (the deform bones' heads) within 1 cm of FK on every baked frame."""
+    import math
+
+    rig = generated_rig()
+    rig.location = (0.4, -0.6, 0.0)
+    if variant != "plain":
+        rig.rotation_euler = (0.0, 0.0, math.radians(-35.0))
+        rig.scale = (0.8, 0.8, 0.8)
+    bpy.context.view_layer.update()
+    info = find_rig(rig)
+    assert {info.ik_controls[JOINT_INDEX["L_Wrist"]], info.poles[JOINT_INDEX["R_Knee"]]} == {
+        "hand_ik.L", "thigh_ik_target.R"}
+    local, root = _test_motion(frames=12)
+    action = bake_action(rig, local, root, bone_names=info.bone_names, rest_fix=info.rest_fix,
+                         **info.control_options())
+    ends = ["DEF-hand.L", "DEF-hand.R", "DEF-foot.L", "DEF-foot.R", "DEF-toe.L", "DEF-toe.R",
+            _deform(info.palms[0]), _deform(info.palms[1]), "DEF-forearm.L", "DEF-shin.R"]
+    frames = range(1, len(local) + 1)
+    fk = _ends(rig, ends, frames)
+    switch_curves = [fc for fc in action_fcurves(action) if fc.data_path.endswith('["IK_FK"]')]
+    pole_curves = [fc for fc in action_fcurves(action) if fc.data_path.endswith('["pole_vector"]')]
+    assert len(switch_curves) == 4 and len(pole_curves) == 4
+    for fc in switch_curves:                 # the animator's switch: every limb to IK
+        fc.keyframe_points[0].co.y = 0.0
+        fc.update()
+    ik = _ends(rig, ends, frames)
+    assert rig.pose.bones["upper_arm_parent.L"]["IK_FK"] == 0.0
+    err = np.linalg.norm(ik - fk, axis=-1)
+    print(f"rigify IK snap ({variant}): wrists/ankles/toes/palms IK vs FK worst {err[:, :8].max() * 1000:.2f} mm; "
+          f"elbow/knee worst {err[:, 8:].max() * 1000:.1f} mm over {len(frames)} frames")
+    assert err[:, :8].max() < 0.01, (ends[int(err[:, :8].max(0).argmax())], float(err.max()))
+    # Elbows and knees: the IK chain bends about its own hinge axis, the FK pose about any: the pole in
+    # the FK bend plane leaves them up to ~2.4 cm off (the ends above are exact).
+    assert err[:, 8:].max() < 0.03, float(err[:, 8:].max())
+    # Without the IK controls keyed the IK pose is elsewhere: the check can fail.
+    for c in {c for c in info.ik_controls + info.poles if c}:
+        for fc in [fc for fc in action_fcurves(action) if fc.data_path.startswith(f'pose.bones["{c}"]')]:
+            fc.mute = True
+    moved = np.linalg.norm(_ends(rig, ends, frames) - fk, axis=-1)
+    assert moved.max() > 0.1, float(moved.max())

@@ -169,7 +169,11 @@ def _generated_rigify() -> list[tuple[str, str | None]]:
                   (f"thigh_parent.{s}", "ORG-spine"), (f"MCH-thigh_parent.{s}", "ORG-spine"),
                   (f"thigh_fk.{s}", f"MCH-thigh_parent.{s}"), (f"shin_fk.{s}", f"thigh_fk.{s}"),
                   (f"MCH-foot_fk.{s}", f"shin_fk.{s}"), (f"foot_fk.{s}", f"MCH-foot_fk.{s}"),
-                  (f"MCH-toe_fk.{s}", f"foot_fk.{s}"), (f"toe_fk.{s}", f"MCH-toe_fk.{s}")]
+                  (f"MCH-toe_fk.{s}", f"foot_fk.{s}"), (f"toe_fk.{s}", f"MCH-toe_fk.{s}"),
+                  (f"MCH-hand_ik.parent.{s}", "root"), (f"hand_ik.{s}", f"MCH-hand_ik.parent.{s}"),
+                  (f"MCH-foot_ik.parent.{s}", "root"), (f"foot_ik.{s}", f"MCH-foot_ik.parent.{s}"),
+                  (f"toe_ik.{s}", f"foot_ik.{s}"), (f"upper_arm_ik_target.{s}", "root"),
+                  (f"thigh_ik_target.{s}", "root")]
     return bones
 
 
@@ -187,8 +191,14 @@ def test_generated_rigify_rig_maps_org_bones_and_names_its_fk_controls() -> None
     assert controls["L_Shoulder"] == "upper_arm_fk.L" and controls["R_Knee"] == "shin_fk.R"
     assert controls["L_Collar"] == "shoulder.L" and controls["Neck"] == "neck" and controls["Head"] == "head"
     assert controls["L_Hand"] is None
-    assert sorted(m.switches) == sorted((f"{b}.{s}", "IK_FK", 1.0) for s in "LR" for b in ("upper_arm_parent",
-                                                                                        "thigh_parent"))
+    assert sorted(m.switches) == sorted((f"{b}.{s}", p, 1.0) for s in "LR" for b in ("upper_arm_parent", "thigh_parent")
+                                        for p in ("IK_FK", "pole_vector"))
+    ik = {j: c for j, c in zip(JOINT_NAMES, m.ik_controls, strict=True) if c}
+    assert ik == {f"{s}_{j}": f"{c}.{s}" for s in "LR" for j, c in (("Wrist", "hand_ik"), ("Ankle", "foot_ik"),
+                                                                      ("Foot", "toe_ik"))}
+    poles = {j: c for j, c in zip(JOINT_NAMES, m.poles, strict=True) if c}
+    assert poles == {"L_Elbow": "upper_arm_ik_target.L", "R_Elbow": "upper_arm_ik_target.R",
+                     "L_Knee": "thigh_ik_target.L", "R_Knee": "thigh_ik_target.R"}
 
 
 AUTO_RIG_PRO = named({"hip": "thigh.{s}", "knee": "leg.{s}", "ankle": "foot.{s}", "toe": "toes_01.{s}",
