@@ -1,6 +1,13 @@
 """The add-on's operators (`bpy.ops.couch.*`): every one does its work in `execute()`, so they run the
 same from the panel, from scripts and in background mode (`blender -b` or the bpy module).
 
+Long bakes. From the panel (a window), Bake is modal: the rollout runs on a worker thread
+(`core.cancel.Worker`, numpy only), a timer shows its progress in the progress bar and status bar,
+Esc cancels it, and only a finished rollout is keyed, on the UI thread. Without a window `invoke`
+falls back to `execute()`. A script stops a blocking Bake or Bake variants with `cancel_check`
+(called with the fraction done, about once a second of motion). A cancel changes nothing. Keying
+onto a rig driven by controls (Rigify) happens after the rollout and is not cancellable.
+
 Bad input never half-happens: each operator first reads and checks everything it needs (chair,
 estimate, start, contacts, armature, model file) and only then changes the scene; a failure reports
 an ERROR that says what is wrong and how to fix it, returns {'CANCELLED'} and leaves the scene as it
@@ -28,6 +35,7 @@ from bpy.app.translations import pgettext_rpt as rpt_
 from bpy.props import BoolProperty
 from mathutils import Matrix, Vector
 
+from ..core.cancel import Cancelled, Worker
 from ..core.chair import ChairError, ChairEstimate, override, sit_target
 from ..core.mesh_field import MeshField
 from ..core.nets import ModelFileError, Models
@@ -303,6 +311,9 @@ class _Operator(bpy.types.Operator):
                 return self.run(context)
         except UserError as e:
             return self.fail(str(e))
+        except Cancelled:
+            self.report({"WARNING"}, rpt_("{} cancelled; nothing was changed").format(self.bl_label))
+            return {"CANCELLED"}
         except Exception as e:  # a bug, not bad input: still cancel cleanly, and say where to look
             import traceback
 
@@ -583,8 +594,14 @@ def _create_body(height: float, collection: bpy.types.Collection | None = None) 
     return make(make_body(height), collection=collection)
 
 
+cancel_check: Callable[[float], bool] | None = None
+"""A script's (or test's) hook: called with the fraction done during a blocking Bake or Bake variants;
+True cancels it (nothing changed, {'CANCELLED'}). In the UI, Esc cancels Bake instead."""
+
+
 class _Progress:
-    """The window manager's progress bar and a status-bar text, where there is a window."""
+    """The window manager's progress bar and a status-bar text, where there is a window; raises
+    `Cancelled` when `cancel_check` says so."""
 
     def __init__(self, context: bpy.types.Context, what: str) -> None:
         self.wm = context.window_manager if getattr(context, "window", None) is not None else None
@@ -602,6 +619,8 @@ class _Progress:
             self.wm.progress_update(int(round(100 * fraction)))
         if self.workspace is not None:
             self.workspace.status_text_set(f"{self.what}: {100 * fraction:.0f}%")
+        if cancel_check is not None and fraction > 0 and cancel_check(fraction):
+            raise Cancelled
 
     def __exit__(self, *_: object) -> None:
         if self.wm is not None:
@@ -630,38 +649,108 @@ def scene_fps(scene: bpy.types.Scene) -> float:
     return float(scene.render.fps) / float(scene.render.fps_base or 1.0)
 
 
+class _BakeInputs:
+    """Everything a bake needs, read and checked before anything in the scene changes."""
+
+    def __init__(self, context: bpy.types.Context) -> None:
+        s = settings(context)
+        self.chair, est = read_chair(context)
+        field = chair_field(est)
+        self.start, self.yaw = read_start(s, est, field)
+        contacts = read_contacts(s, est, field)
+        self.arm, self.info = read_armature(s)
+        self.body = self.info.body if self.info is not None else make_body(float(s.body_height))
+        self.models = load_models(context)
+        self.task = make_scene(field, est.pose, sit_target(est, field, self.body), contacts)
+        self.seconds, self.stand_up = float(s.seconds), bool(s.stand_up)
+        self.contact_lock, self.style = bool(s.contact_lock), str(s.style)
+
+    def synthesise(self, progress: Callable[[float], None]) -> Any:
+        """The motion (pure numpy: safe on a worker thread); `progress` may raise `Cancelled`."""
+        try:
+            motion = synthesize(self.models, self.body, self.task, self.start, self.yaw, seconds=self.seconds,
+                                stand_up=self.stand_up, contact_lock=self.contact_lock, style=self.style,
+                                progress=progress)
+        except ValueError as e:
+            raise UserError(f"Synthesis failed: {e}") from e
+        if not np.isfinite(motion.local_rot).all() or not np.isfinite(motion.pelvis).all():
+            raise UserError("Synthesis produced non-finite poses: try another start point or seed.")
+        return motion
+
+
+_NAVIGATION_EVENTS = {"MIDDLEMOUSE", "WHEELUPMOUSE", "WHEELDOWNMOUSE", "MOUSEMOVE", "INBETWEEN_MOUSEMOVE",
+                      "TRACKPADPAN", "TRACKPADZOOM", "MOUSEROTATE", "MOUSESMARTZOOM"}
+
+
 class COUCH_OT_bake(_Operator):
-    """Synthesise the walk-up-and-sit motion and key it onto the armature as a new action"""
+    """Synthesise the walk-up-and-sit motion and key it onto the armature as a new action (Esc cancels)"""
 
     bl_idname = "couch.bake"
     bl_label = "Bake"
 
     def run(self, context: bpy.types.Context) -> set[str]:
+        """The blocking path (scripts, background mode, the tests): `cancel_check` can stop it."""
         t0 = time.perf_counter()
-        s = settings(context)
-        scene = context.scene
-        # Read and check everything first: nothing in the scene changes before synthesis succeeded.
-        chair, est = read_chair(context)
-        field = chair_field(est)
-        start, yaw = read_start(s, est, field)
-        contacts = read_contacts(s, est, field)
-        arm, info = read_armature(s)
-        body = info.body if info is not None else make_body(float(s.body_height))
-        models = load_models(context)
-        goal = sit_target(est, field, body)
-        task = make_scene(field, est.pose, goal, contacts)
-        try:
-            with _Progress(context, "COUCH: synthesising") as progress:
-                motion = synthesize(models, body, task, start, yaw, seconds=float(s.seconds), stand_up=bool(s.stand_up),
-                                    contact_lock=bool(s.contact_lock), style=str(s.style), progress=progress)
-        except ValueError as e:
-            raise UserError(f"Synthesis failed: {e}") from e
-        if not np.isfinite(motion.local_rot).all() or not np.isfinite(motion.pelvis).all():
-            raise UserError("Synthesis produced non-finite poses: try another start point or seed.")
+        inputs = _BakeInputs(context)
+        with _Progress(context, "COUCH: synthesising") as progress:
+            motion = inputs.synthesise(progress)
+        return self.apply(context, inputs, motion, t0)
 
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        """From the UI: the rollout on a worker thread, the progress bar and status text updated by a
+        timer, Esc cancels (nothing changed); without a window, the blocking path."""
+        if getattr(context, "window", None) is None:
+            return self.execute(context)
+        self._t0 = time.perf_counter()
+        try:
+            self._inputs = _BakeInputs(context)
+        except UserError as e:
+            return self.fail(str(e))
+        wm = context.window_manager
+        self._worker = Worker(self._inputs.synthesise)
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        self._progress = _Progress(context, rpt_("COUCH: synthesising (Esc cancels)")).__enter__()
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _stop(self, context: bpy.types.Context) -> None:
+        context.window_manager.event_timer_remove(self._timer)
+        self._progress.__exit__()
+
+    def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        """Esc asks the worker to stop; each timer tick shows its progress and, once it ended, keys the
+        motion (or reports the cancel / the error, the scene unchanged)."""
+        if event.type == "ESC" and event.value == "PRESS":
+            self._worker.job.cancel()
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"} if event.type in _NAVIGATION_EVENTS else {"RUNNING_MODAL"}
+        if not self._worker.done:
+            self._progress(self._worker.job.fraction)
+            return {"RUNNING_MODAL"}
+        self._stop(context)
+        error = self._worker.error
+        if isinstance(error, Cancelled):
+            self.report({"WARNING"}, rpt_("Bake cancelled; nothing was changed"))
+            return {"CANCELLED"}
+        if isinstance(error, UserError):
+            return self.fail(str(error))
+        if error is not None:
+            return self.fail(rpt_("Bake failed unexpectedly ({}: {}); nothing was changed.").format(
+                type(error).__name__, error))
+        try:
+            with _undo_on_error():
+                return self.apply(context, self._inputs, self._worker.result, self._t0)
+        except UserError as e:
+            return self.fail(str(e))
+
+    def apply(self, context: bpy.types.Context, inputs: _BakeInputs, motion: Any, t0: float) -> set[str]:
+        """Key the synthesised motion (the only step that changes the scene)."""
         from ..core.resample import resample_motion
         from .bake import bake_action
 
+        s = settings(context)
+        scene = context.scene
+        chair, arm, info, body = inputs.chair, inputs.arm, inputs.info, inputs.body
         fps = scene_fps(scene)
         local_rot, pelvis = resample_motion(motion.local_rot, motion.pelvis, motion.fps, fps)
         rest_fix, controls = None, {}

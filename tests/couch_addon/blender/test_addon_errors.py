@@ -51,7 +51,8 @@ def _call(op: type, **props: Any) -> tuple[set[str], list[tuple[set[str], str]]]
     reports: list[tuple[set[str], str]] = []
     if op is ops.COUCH_OT_heatmap:
         props = {"remove": False, **props}
-    stub = type("Stub", (), {"run": op.run, "fail": ops._Operator.fail, "bl_label": op.bl_label, **props,
+    helpers = {k: v for k, v in vars(op).items() if callable(v) and k not in ("invoke", "modal", "poll")}
+    stub = type("Stub", (), {**helpers, "run": op.run, "fail": ops._Operator.fail, "bl_label": op.bl_label, **props,
                              "report": lambda self, kind, text: reports.append((kind, text))})()
     return ops._Operator.execute(stub, bpy.context), reports
 

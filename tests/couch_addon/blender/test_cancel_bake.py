@@ -1,0 +1,97 @@
+"""Cancelling a long bake in the real bpy module: through execute() (a script's `cancel_check`, the
+path scripts and background mode use), through INVOKE_DEFAULT (no window: the same blocking path)
+and through the modal path's own code (a worker thread, Esc, timer ticks) driven by hand, since the
+bpy module runs no modal handlers. A cancelled bake leaves the scene exactly as it was."""
+
+from __future__ import annotations
+
+import time
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from couch_addon.blender import operators as ops  # noqa: E402
+from couch_addon.core.cancel import Worker  # noqa: E402
+from tests.couch_addon.blender.test_addon_errors import _call, _snapshot  # noqa: E402
+from tests.couch_addon.blender.test_studio import ready_scene  # noqa: E402
+
+pytestmark = pytest.mark.usefixtures("addon")
+
+
+def test_a_script_cancels_the_blocking_bake_and_nothing_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+    s = bpy.context.scene.couch
+    ready_scene(s, seconds=8.0)
+    before = _snapshot()
+    seen: list[float] = []
+    monkeypatch.setattr(ops, "cancel_check", lambda f: seen.append(f) or f >= 0.5)
+    result, reports = _call(ops.COUCH_OT_bake)
+    assert result == {"CANCELLED"} and reports == [({"WARNING"}, "Bake cancelled; nothing was changed")], reports
+    assert seen[-1] == pytest.approx(0.5) and len(seen) == 4     # once per second of motion, stopped at 4 of 8 s
+    assert _snapshot() == before
+    assert bpy.ops.couch.bake() == {"CANCELLED"} and _snapshot() == before     # and through bpy.ops
+    monkeypatch.setattr(ops, "cancel_check", None)
+    assert bpy.ops.couch.bake("INVOKE_DEFAULT") == {"FINISHED"}     # no window: the blocking path bakes
+    assert s.armature is not None and s.armature.animation_data.action is not None
+
+
+class _Context:
+    """bpy.context with a window manager whose timer calls are recorded (the bpy module has no window)."""
+
+    def __init__(self) -> None:
+        self.timers_removed = 0
+        self.window_manager = SimpleNamespace(event_timer_remove=lambda _t: self._removed())
+
+    def _removed(self) -> None:
+        self.timers_removed += 1
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(bpy.context, name)
+
+
+def _modal_bake(esc_after_ticks: int | None) -> tuple[set[str], list[tuple[set[str], str]], int, _Context]:
+    """Run COUCH_OT_bake's invoke-time set-up and modal() on a stand-in operator: timer ticks every
+    20 ms, Esc pressed after `esc_after_ticks` ticks (None: never), until modal() ends."""
+    reports: list[tuple[set[str], str]] = []
+    op = SimpleNamespace(report=lambda kind, text: reports.append((kind, text)), bl_label="Bake")
+    op.fail = lambda message: ops._Operator.fail(op, message)
+    op.apply = lambda *a: ops.COUCH_OT_bake.apply(op, *a)
+    op._stop = lambda c: ops.COUCH_OT_bake._stop(op, c)
+    context = _Context()
+    op._t0 = time.perf_counter()
+    op._inputs = ops._BakeInputs(bpy.context)
+    op._worker, op._timer = Worker(op._inputs.synthesise), object()
+    op._progress = ops._Progress(bpy.context, "test").__enter__()
+    ticks = 0
+    while True:
+        if esc_after_ticks is not None and ticks == esc_after_ticks:
+            assert ops.COUCH_OT_bake.modal(op, context, SimpleNamespace(type="ESC", value="PRESS")) == {
+                "RUNNING_MODAL"}
+        assert ops.COUCH_OT_bake.modal(op, context, SimpleNamespace(type="MOUSEMOVE", value="NOTHING")) == {
+            "PASS_THROUGH"}
+        result = ops.COUCH_OT_bake.modal(op, context, SimpleNamespace(type="TIMER", value="NOTHING"))
+        if result != {"RUNNING_MODAL"}:
+            return result, reports, ticks, context
+        ticks += 1
+        time.sleep(0.02)
+
+
+def test_the_modal_bake_cancels_on_esc_and_otherwise_bakes() -> None:
+    s = bpy.context.scene.couch
+    ready_scene(s, seconds=30.0)
+    before = _snapshot()
+    t0 = time.perf_counter()
+    result, reports, ticks, context = _modal_bake(esc_after_ticks=2)
+    cancelled_in = time.perf_counter() - t0
+    assert result == {"CANCELLED"} and reports == [({"WARNING"}, "Bake cancelled; nothing was changed")], reports
+    assert context.timers_removed == 1 and _snapshot() == before
+    s.seconds = 4.0
+    t0 = time.perf_counter()
+    result, reports, ticks, context = _modal_bake(esc_after_ticks=None)
+    print(f"modal bake: 30 s clip cancelled after {cancelled_in:.2f} s; 4 s clip baked in "
+          f"{time.perf_counter() - t0:.2f} s over {ticks} timer ticks")
+    assert result == {"FINISHED"} and reports[0][1].startswith("Baked 120 frames"), reports
+    assert ticks >= 1 and context.timers_removed == 1
+    assert s.armature is not None and [a.name for a in bpy.data.actions] == [s.armature.animation_data.action.name]
