@@ -6,7 +6,8 @@ under the user scripts folder (`bpy.utils.user_resource("SCRIPTS")`, which follo
 `BLENDER_USER_RESOURCES` / `BLENDER_USER_SCRIPTS`), holding {"format": "couch-bone-map",
 "version": 1, "joints": {SMPL joint: bone name}}. Loading a preset onto a rig keeps the preset's
 bone for each joint the rig has, and the automatic guess for the others (reported), so a preset
-made on one character still helps on a variant whose bones differ a little.
+made on one character still helps on a variant whose bones differ a little. Delete preset removes
+the file (not undoable: from the panel it asks first).
 """
 
 from __future__ import annotations
@@ -68,6 +69,19 @@ def load_preset(name: str) -> dict[str, str]:
     if not isinstance(joints, dict):
         raise PresetError(f"{path} is not a COUCH bone mapping preset.")
     return {j: str(joints.get(j, "") or "") for j in JOINT_NAMES}
+
+
+def delete_preset(name: str) -> Path:
+    """Remove preset `name`'s file; returns its path. Raises PresetError when there is no such preset."""
+    path = preset_dir() / f"{clean_name(name)}.json"
+    if not path.is_file():
+        have = ", ".join(preset_names()) or "none saved yet"
+        raise PresetError(f"No bone mapping preset '{name}' to delete in {path.parent} (presets: {have}).")
+    try:
+        path.unlink()
+    except OSError as e:
+        raise PresetError(f"Bone mapping preset {path} cannot be deleted: {e}") from e
+    return path
 
 
 def apply_preset(preset: dict[str, str], bones: set[str], auto: dict[str, str]) -> tuple[dict[str, str], list[str]]:

@@ -1104,6 +1104,39 @@ class COUCH_OT_load_bone_map_preset(_Operator):
         return {"FINISHED"}
 
 
+class COUCH_OT_delete_bone_map_preset(_Operator):
+    """Delete a saved bone mapping preset (its JSON file in the user presets folder); this cannot be undone"""
+
+    bl_idname = "couch.delete_bone_map_preset"
+    bl_label = "Delete preset"
+    bl_options = {"REGISTER"}     # a file on disk: Blender's undo would not bring it back
+
+    name: bpy.props.StringProperty(name="Name", description="The preset to delete (default: Preset name in the panel)")
+
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        """From the panel: ask first, the file is gone for good."""
+        if getattr(context, "window", None) is None:
+            return self.execute(context)
+        return context.window_manager.invoke_confirm(self, event)
+
+    def run(self, context: bpy.types.Context) -> set[str]:
+        from .bone_map_presets import PresetError, clean_name, delete_preset, preset_names
+
+        s = settings(context)
+        name = self.name or s.bone_map_preset
+        if not name.strip():
+            raise UserError(rpt_("Which preset? Type its name next to Save preset (presets: {}).").format(
+                ", ".join(preset_names()) or rpt_("none saved yet")))
+        try:
+            path = delete_preset(name)
+        except PresetError as e:
+            raise UserError(str(e)) from e
+        if s.bone_map_preset and clean_name(s.bone_map_preset) == path.stem:
+            s.bone_map_preset = ""
+        self.report({"INFO"}, rpt_("Deleted bone mapping preset '{}' ({})").format(path.stem, path))
+        return {"FINISHED"}
+
+
 class COUCH_OT_use_take(_Operator):
     """Play this take (a baked action kept in the file) on the armature"""
 
@@ -1132,6 +1165,7 @@ classes = (
     COUCH_OT_snap_contacts, COUCH_OT_sample_contacts, COUCH_OT_heatmap, COUCH_OT_create_body,
     COUCH_OT_bake, COUCH_OT_bake_variants, COUCH_OT_render_preview, COUCH_OT_playblast, COUCH_OT_use_take,
     COUCH_OT_auto_map, COUCH_OT_save_bone_map_preset, COUCH_OT_load_bone_map_preset,
+    COUCH_OT_delete_bone_map_preset,
 )
 
 

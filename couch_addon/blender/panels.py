@@ -170,6 +170,7 @@ class VIEW3D_PT_couch_bone_map(_SubPanel, bpy.types.Panel):
         row.menu(COUCH_MT_bone_map_presets.bl_idname, text="Load preset", icon="PRESET")
         row.prop(s, "bone_map_preset", text="")
         row.operator("couch.save_bone_map_preset", text="", icon="ADD")
+        row.operator("couch.delete_bone_map_preset", text="", icon="REMOVE")
         if s.bone_map_rig != arm.name or not len(s.bone_map):
             _hint(layout, "Automatic mapping by names; press Auto-map to see and edit it")
             return

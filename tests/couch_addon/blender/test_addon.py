@@ -439,7 +439,8 @@ def test_bake_reports_progress_and_timing(addon: Any, monkeypatch: pytest.Monkey
 
     monkeypatch.setattr(ops, "synthesize", spy)
     reports: list[tuple[set[str], str]] = []
-    stub = type("Stub", (), {"run": ops.COUCH_OT_bake.run, "fail": ops._Operator.fail, "bl_label": "Bake",
+    stub = type("Stub", (), {"run": ops.COUCH_OT_bake.run, "apply": ops.COUCH_OT_bake.apply,
+                             "fail": ops._Operator.fail, "bl_label": "Bake",
                              "report": lambda self, kind, text: reports.append((kind, text))})()
     assert ops._Operator.execute(stub, bpy.context) == {"FINISHED"}
     assert len(seen) >= 3 and seen == sorted(seen) and seen[-1] == pytest.approx(1.0)

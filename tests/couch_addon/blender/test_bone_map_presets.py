@@ -69,3 +69,29 @@ def test_preset_round_trip(addon: Any, tmp_path: Path) -> None:
     assert menu_log["ops"] == ["couch.load_bone_map_preset"]
     result, reports = _call(ops.COUCH_OT_load_bone_map_preset, name="nope")
     assert result == {"CANCELLED"} and "studio rig_v2" in reports[0][1], reports
+
+
+def test_preset_delete(addon: Any) -> None:
+    """Delete preset removes the file from the presets folder and the menu, clears the name field
+    when it named that preset, and refuses a preset that is not there (naming the saved ones)."""
+    from couch_addon.blender.bone_map_presets import preset_dir, preset_names, save_preset
+
+    s = addon
+    s.armature = humanoid_rig(MIXAMO, name="Studio")
+    save_preset("keep me", {"Pelvis": "mixamorig:Hips"})
+    save_preset("old rig", {"Pelvis": "mixamorig:Hips"})
+    s.bone_map_preset = "old rig"
+    log = _draw_all()
+    assert "couch.delete_bone_map_preset" in log["ops"]
+    result, reports = _call(ops.COUCH_OT_delete_bone_map_preset, name="")     # the name field's preset
+    assert result == {"FINISHED"} and "Deleted bone mapping preset 'old rig'" in reports[0][1], reports
+    assert preset_names() == ["keep me"] and not (preset_dir() / "old rig.json").exists()
+    assert s.bone_map_preset == ""
+    s.bone_map_preset = "keep me"
+    result, reports = _call(ops.COUCH_OT_delete_bone_map_preset, name="old rig")
+    assert result == {"CANCELLED"} and [k for k, _ in reports] == [{"ERROR"}], reports
+    assert "No bone mapping preset 'old rig' to delete" in reports[0][1] and "keep me" in reports[0][1]
+    assert bpy.ops.couch.delete_bone_map_preset("INVOKE_DEFAULT") == {"FINISHED"}    # no window: no question
+    assert preset_names() == [] and s.bone_map_preset == ""
+    result, reports = _call(ops.COUCH_OT_delete_bone_map_preset, name="")
+    assert result == {"CANCELLED"} and "none saved yet" in reports[0][1], reports
