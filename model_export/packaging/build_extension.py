@@ -8,8 +8,9 @@ never bundled.
 * The repository's ``blender_manifest.toml`` holds no generated entries; the zip's copy is that file with
   one ``wheels = [...]`` line added (the wheel files actually bundled). Versions are the pins of
   ``pyproject.toml``, platforms those of the manifest: one source of truth each.
-* Wheels come from ``pip download --no-deps --only-binary=:all:`` for Blender's Python (cp311) and each
-  platform, into a cache folder (``$COUCH_WHEEL_CACHE``, else ``$XDG_CACHE_HOME/couch_wheels``, else
+* Wheels come from ``pip download --no-deps --only-binary=:all:`` for each Python the admitted Blender
+  releases embed (``PYTHON_VERSIONS``: cp311 for 4.4 to 5.0, cp313 for 5.1) and each platform, into a
+  cache folder (``$COUCH_WHEEL_CACHE``, else ``$XDG_CACHE_HOME/couch_wheels``, else
   ``~/.cache/couch_wheels``); pip is not run at all when the cache already holds every wheel.
   ``--wheels DIR`` takes wheels from DIR only (offline) and fails, naming them, if any is missing.
 * No ``__pycache__``, tests, ``.pyc`` or dot-files go in. Entries are sorted and dated 1980-01-01, so the same
@@ -37,12 +38,17 @@ MANIFEST = ROOT / "blender_manifest.toml"
 PYPROJECT = ROOT / "pyproject.toml"
 
 BUNDLED = ("trimesh", "xatlas")
-# Blender 4.4 to 5.0 embed Python 3.11.
-PYTHON_VERSION = "3.11"
-PYTHON_TAG = "cp311"
+# The Pythons wheels are bundled for: Blender 4.4 to 5.0 embed 3.11, Blender 5.1 embeds 3.13. Blender
+# installs the wheels of its own Python from the zip (and refuses an extension with none for it).
+PYTHON_VERSIONS = ("3.11", "3.13")
+PYTHON_TAG = "cp311"          # the oldest: wheel_supports' default
 # The Python each Blender release embeds (the VFX reference platform of its year); the manifest's
-# [blender_version_min, blender_version_max) may only admit releases listed here on PYTHON_VERSION.
+# [blender_version_min, blender_version_max) may only admit releases listed here on a PYTHON_VERSIONS one.
 BLENDER_PYTHON = {(4, 4): "3.11", (4, 5): "3.11", (5, 0): "3.11", (5, 1): "3.13"}
+
+
+def _tag(python_version: str) -> str:
+    return "cp" + python_version.replace(".", "")
 # Blender platform -> pip --platform tags of wheels it can load (Blender 4.4+ needs glibc 2.28 and
 # macOS 11.2; pip expands a macOS tag to older macOS versions, but not manylinux_2_28 to older glibc).
 PIP_PLATFORMS = {
@@ -108,23 +114,25 @@ def _version(text: str) -> tuple[int, int, int]:
 
 
 def check_blender_range(data: dict, path: Path = MANIFEST) -> list[tuple[int, int]]:
-    """The Blender releases the manifest admits, each checked to embed the wheels' Python: a Blender
-    on another Python refuses the extension (its cp311 wheels do not load), so the manifest must
-    stop below it with `blender_version_max` (exclusive). Raises BuildError."""
+    """The Blender releases the manifest admits, each checked to embed a Python the wheels are bundled
+    for: a Blender on another Python refuses the extension (no wheel of its Python), so the manifest
+    must stop below it with `blender_version_max` (exclusive). Raises BuildError."""
     if "blender_version_max" not in data:
-        first_other = min(v for v, py in BLENDER_PYTHON.items() if py != PYTHON_VERSION)
-        raise BuildError(f"{path}: no blender_version_max: the bundled wheels are {PYTHON_TAG} and Blender "
-                         f"{first_other[0]}.{first_other[1]} runs Python {BLENDER_PYTHON[first_other]}; set "
-                         f"blender_version_max = \"{first_other[0]}.{first_other[1]}.0\"")
+        others = [v for v, py in BLENDER_PYTHON.items() if py not in PYTHON_VERSIONS]
+        stop = min(others) if others else (max(BLENDER_PYTHON)[0], max(BLENDER_PYTHON)[1] + 1)
+        raise BuildError(f"{path}: no blender_version_max: the bundled wheels are for Python "
+                         f"{', '.join(PYTHON_VERSIONS)} and Blender {stop[0]}.{stop[1]} runs "
+                         f"{'Python ' + BLENDER_PYTHON[stop] if stop in BLENDER_PYTHON else 'a Python not known here'}"
+                         f"; set blender_version_max = \"{stop[0]}.{stop[1]}.0\"")
     lo, hi = _version(data["blender_version_min"]), _version(data["blender_version_max"])
     if hi <= lo:
         raise BuildError(f"{path}: blender_version_max {data['blender_version_max']} is not above "
                          f"blender_version_min {data['blender_version_min']}")
     admitted = [v for v in sorted(BLENDER_PYTHON) if lo < (*v, 99) and (*v, 0) < hi]
-    wrong = [v for v in admitted if BLENDER_PYTHON[v] != PYTHON_VERSION]
+    wrong = [v for v in admitted if BLENDER_PYTHON[v] not in PYTHON_VERSIONS]
     if wrong:
         raise BuildError(f"{path}: Blender {wrong[0][0]}.{wrong[0][1]} runs Python {BLENDER_PYTHON[wrong[0]]}, "
-                         f"not the wheels' {PYTHON_VERSION}: lower blender_version_max to "
+                         f"not one of the wheels' {', '.join(PYTHON_VERSIONS)}: lower blender_version_max to "
                          f"{wrong[0][0]}.{wrong[0][1]}.0 (or bundle wheels for it)")
     newest = max(BLENDER_PYTHON)
     if hi > (newest[0], newest[1] + 1, 0):
@@ -175,24 +183,27 @@ def wheel_supports(filename: str, platform: str, python_tag: str = PYTHON_TAG) -
     return any(p == "any" or platform in blender_platforms_of_tag(p) for p in plats)
 
 
-def select_wheels(wheel_dir: Path, requirements: Sequence[str], platforms: Sequence[str]) -> list[Path]:
-    """One wheel per (requirement, platform) from ``wheel_dir``, de-duplicated (a pure wheel serves all).
+def select_wheels(wheel_dir: Path, requirements: Sequence[str], platforms: Sequence[str],
+                  pythons: Sequence[str] = PYTHON_VERSIONS) -> list[Path]:
+    """One wheel per (requirement, platform, Python) from ``wheel_dir``, de-duplicated (a pure wheel
+    serves all).
 
-    Raises BuildError naming every (requirement, platform) that has no wheel there."""
+    Raises BuildError naming every (requirement, platform, Python) that has no wheel there."""
     have = sorted(Path(wheel_dir).glob("*.whl")) if Path(wheel_dir).is_dir() else []
     chosen: dict[str, Path] = {}
     missing = []
     for req in requirements:
         name, version = req.split("==")
         for platform in platforms:
-            fits = [w for w in have if parse_wheel_name(w.name)[:2] == (_canonical(name), version)
-                    and wheel_supports(w.name, platform)]
-            # Prefer a platform wheel over a pure one, then the file name, so the choice is stable.
-            fits.sort(key=lambda w: ("any" in parse_wheel_name(w.name)[4], w.name))
-            if fits:
-                chosen[fits[0].name] = fits[0]
-            else:
-                missing.append(f"{req} for {platform}")
+            for py in pythons:
+                fits = [w for w in have if parse_wheel_name(w.name)[:2] == (_canonical(name), version)
+                        and wheel_supports(w.name, platform, _tag(py))]
+                # Prefer a platform wheel over a pure one, then the file name, so the choice is stable.
+                fits.sort(key=lambda w: ("any" in parse_wheel_name(w.name)[4], w.name))
+                if fits:
+                    chosen[fits[0].name] = fits[0]
+                else:
+                    missing.append(f"{req} for {platform}" + (f" (Python {py})" if len(pythons) > 1 else ""))
     if missing:
         raise BuildError(f"no wheel in {wheel_dir} for: " + "; ".join(missing))
     return [chosen[k] for k in sorted(chosen)]
@@ -204,22 +215,23 @@ def download_wheels(requirements: Sequence[str], platforms: Sequence[str], cache
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     for platform in platforms:
-        todo = []
-        for req in requirements:
-            try:
-                select_wheels(cache_dir, [req], [platform])
-            except BuildError:
-                todo.append(req)
-        if not todo:
-            continue
-        log(f"downloading {' '.join(todo)} for {platform} into {cache_dir}")
-        cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-               "--python-version", PYTHON_VERSION, "--implementation", "cp", "--abi", PYTHON_TAG,
-               *[a for tag in PIP_PLATFORMS[platform] for a in ("--platform", tag)],
-               "--dest", str(cache_dir), "--quiet", *todo]
-        run = subprocess.run(cmd, capture_output=True, text=True)
-        if run.returncode != 0:
-            raise BuildError(f"pip download failed for {platform}:\n{run.stdout}{run.stderr}")
+        for py in PYTHON_VERSIONS:
+            todo = []
+            for req in requirements:
+                try:
+                    select_wheels(cache_dir, [req], [platform], [py])
+                except BuildError:
+                    todo.append(req)
+            if not todo:
+                continue
+            log(f"downloading {' '.join(todo)} for {platform}, Python {py} into {cache_dir}")
+            cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
+                   "--python-version", py, "--implementation", "cp", "--abi", _tag(py),
+                   *[a for tag in PIP_PLATFORMS[platform] for a in ("--platform", tag)],
+                   "--dest", str(cache_dir), "--quiet", *todo]
+            run = subprocess.run(cmd, capture_output=True, text=True)
+            if run.returncode != 0:
+                raise BuildError(f"pip download failed for {platform}, Python {py}:\n{run.stdout}{run.stderr}")
     return select_wheels(cache_dir, requirements, platforms)
 
 

@@ -172,14 +172,24 @@ def test_every_platform_gets_one_loadable_wheel_of_each_package_by_blenders_rule
     assert ext.pkg_manifest_from_dict_and_validate(manifest, from_repo=False, strict=True).id == EXT_ID
     assert {"linux-x64", "windows-x64", "macos-arm64"} <= set(manifest["platforms"])
     for platform in manifest["platforms"]:
-        # Blender's own filter: which of the listed wheels it installs on this platform.
+        # Blender's own filter: which of the listed wheels it installs on this platform, then per
+        # Python (Blender installs those of its own Python): one of each package for every Python.
         chosen = ext.paths_filter_wheels_by_platform(manifest["wheels"], platform)
-        packages = sorted(bx.parse_wheel_name(Path(w).name)[0] for w in chosen)
-        assert packages == ["trimesh", "xatlas"], (platform, chosen)
-    # All the wheels are for Blender's Python 3.11 (Blender refuses an extension whose wheels are not).
+        for tag in ("cp311", "cp313"):
+            fit = [w for w in chosen if bx.wheel_supports(Path(w).name, platform, tag)]
+            packages = sorted(bx.parse_wheel_name(Path(w).name)[0] for w in fit)
+            assert packages == ["trimesh", "xatlas"], (platform, tag, chosen)
+    # Wheels for the Pythons of every Blender the manifest admits (4.4-5.0: 3.11, 5.1: 3.13), no others.
     versions = ext.python_versions_from_wheels(manifest["wheels"])
-    assert isinstance(versions, set) and (3, 11) in {v for v in versions if len(v) == 2}, versions
-    assert not {v for v in versions if len(v) == 2} - {(3, 11)}
+    assert isinstance(versions, set) and {v for v in versions if len(v) == 2} == {(3, 11), (3, 13)}, versions
+    admitted = {bx.BLENDER_PYTHON[v] for v in bx.check_blender_range(manifest)}
+    assert admitted == {"3.11", "3.13"} == set(bx.PYTHON_VERSIONS)
+    xatlas = sorted(Path(w).name for w in manifest["wheels"] if Path(w).name.startswith("xatlas"))
+    assert len(xatlas) == 2 * len(manifest["platforms"]), xatlas      # one per platform and Python
+    with zipfile.ZipFile(path) as zf:
+        cp313 = sum(i.file_size for i in zf.infolist() if "-cp313-" in i.filename)
+    print(f"zip {path.stat().st_size / 2**20:.1f} MiB, of which cp313 wheels {cp313 / 2**20:.2f} MiB")
+    assert 0 < cp313 < 1.5 * 2**20 and path.stat().st_size < 20 * 2**20   # a second Python costs ~0.9 MB
 
 
 @pytest.mark.parametrize("tag", ["any", "manylinux_2_17_x86_64", "manylinux2014_x86_64", "manylinux_2_28_aarch64",
@@ -258,21 +268,41 @@ def test_repo_manifest_has_no_generated_entries() -> None:
 
 
 def test_manifest_admits_only_blenders_on_the_wheels_python(monkeypatch: pytest.MonkeyPatch) -> None:
-    """blender_version_max stops below the first Blender on another Python than the cp311 wheels."""
+    """blender_version_max stops below the first Blender on a Python no bundled wheel is for (5.1, on
+    3.13, is admitted: cp313 wheels are bundled), and below releases whose Python is not known."""
     data = bx.read_manifest()
-    assert bx.check_blender_range(data) == [(4, 4), (4, 5), (5, 0)]
-    assert {bx.BLENDER_PYTHON[v] for v in bx.check_blender_range(data)} == {bx.PYTHON_VERSION}
+    assert bx.check_blender_range(data) == [(4, 4), (4, 5), (5, 0), (5, 1)]
+    assert {bx.BLENDER_PYTHON[v] for v in bx.check_blender_range(data)} == set(bx.PYTHON_VERSIONS)
     base = {k: v for k, v in data.items() if k != "blender_version_max"}
-    with pytest.raises(bx.BuildError, match=r"no blender_version_max.*set blender_version_max = \"5.1.0\""):
+    with pytest.raises(bx.BuildError, match=r"no blender_version_max.*set blender_version_max = \"5.2.0\""):
         bx.check_blender_range(base)
-    with pytest.raises(bx.BuildError, match=r"Blender 5.1 runs Python 3.13.*lower blender_version_max to 5.1.0"):
-        bx.check_blender_range({**base, "blender_version_max": "5.2.0"})
+    with pytest.raises(bx.BuildError, match="not known here"):
+        bx.check_blender_range({**base, "blender_version_max": "5.3.0"})
     with pytest.raises(bx.BuildError, match="is not above"):
         bx.check_blender_range({**base, "blender_version_max": "4.4.0"})
     assert bx.check_blender_range({**base, "blender_version_max": "5.0.1"}) == [(4, 4), (4, 5), (5, 0)]
+    monkeypatch.setattr(bx, "PYTHON_VERSIONS", ("3.11",))      # cp311 wheels only: 5.1 must be excluded
+    with pytest.raises(bx.BuildError, match=r"Blender 5.1 runs Python 3.13.*lower blender_version_max to 5.1.0"):
+        bx.check_blender_range(data)
+    with pytest.raises(bx.BuildError, match=r"no blender_version_max.*set blender_version_max = \"5.1.0\""):
+        bx.check_blender_range(base)
     monkeypatch.setattr(bx, "BLENDER_PYTHON", {(4, 4): "3.11", (4, 5): "3.11"})   # releases not yet known
     with pytest.raises(bx.BuildError, match="not known here"):
         bx.check_blender_range({**base, "blender_version_max": "5.1.0"})
+
+
+def test_wheel_selection_needs_a_wheel_for_every_python(tmp_path: Path) -> None:
+    """select_wheels wants each (package, platform, Python): a cp311-only folder misses cp313."""
+    for name in ("xatlas-0.0.11-cp311-cp311-win_amd64.whl", "trimesh-4.6.8-py3-none-any.whl"):
+        (tmp_path / name).write_bytes(b"")
+    assert [w.name for w in bx.select_wheels(tmp_path, ["xatlas==0.0.11", "trimesh==4.6.8"], ["windows-x64"],
+                                             ["3.11"])] == ["trimesh-4.6.8-py3-none-any.whl",
+                                                            "xatlas-0.0.11-cp311-cp311-win_amd64.whl"]
+    with pytest.raises(bx.BuildError, match=r"xatlas==0.0.11 for windows-x64 \(Python 3.13\)") as e:
+        bx.select_wheels(tmp_path, ["xatlas==0.0.11", "trimesh==4.6.8"], ["windows-x64"])
+    assert "trimesh" not in str(e.value)          # the pure wheel serves both Pythons
+    (tmp_path / "xatlas-0.0.11-cp313-cp313-win_amd64.whl").write_bytes(b"")
+    assert len(bx.select_wheels(tmp_path, ["xatlas==0.0.11", "trimesh==4.6.8"], ["windows-x64"])) == 3
 
 
 # ---------------------------------------------------------------------------------------------------------
