@@ -75,8 +75,16 @@ import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
 from mathutils import Euler, Matrix, Quaternion, Vector
 
-from ..core.key_reduction import add_worst, channel_bound, channel_error, first_share, keep_channel
-from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
+from ..core.key_reduction import (
+    add_worst,
+    channel_bound,
+    channel_error,
+    first_share,
+    keep_channel,
+    keep_effectors,
+    rotation_matrices,
+)
+from ..core.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
 from .rig import find_rig, rest_frame, world_rotation_scale
 
 BAKE_PROPERTY = "couch_bake"
@@ -343,24 +351,88 @@ def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolatio
     fc.update()
 
 
+def _channel_keys(x: np.ndarray, y: np.ndarray, interpolation: str, tolerance: float,
+                  error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float) -> np.ndarray:
+    """The keys (N, C) one channel's curves keep to stay within `tolerance` played linear or stepped
+    (`core.key_reduction.keep_channel`; every key with no tolerance)."""
+    if tolerance <= 0 or len(x) < 3:
+        return np.ones(y.shape, bool)
+    return keep_channel(x, y, tolerance, error, constant=interpolation == "CONSTANT", share=share)
+
+
 def _reduce_channel(curves: list[bpy.types.FCurve], x: np.ndarray, y: np.ndarray, interpolation: str,
-                    tolerance: float, error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float) -> int:
+                    tolerance: float, error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float,
+                    keep: np.ndarray | None = None) -> int:
     """Key one channel's values y (N, C) at times x on its C curves with as few keys as keep it within
-    `tolerance` by `error` at every sample (`core.key_reduction.keep_channel`); returns the keys written."""
+    `tolerance` by `error` at every sample (or the keys `keep` (N, C) chosen already); returns the
+    keys written."""
     def write(keep: np.ndarray) -> None:
         for i, fc in enumerate(curves):
             _write_keys(fc, x[keep[:, i]], y[keep[:, i], i], interpolation)
 
-    if tolerance <= 0 or len(x) < 3:
-        write(np.ones(y.shape, bool))
-        return y.size
-    keep = keep_channel(x, y, tolerance, error, constant=interpolation == "CONSTANT", share=share)
+    if keep is None:
+        keep = _channel_keys(x, y, interpolation, tolerance, error, share)
     write(keep)
+    if keep.all():
+        return y.size
     # Bezier handles overshoot where a straight segment was enough: keys back there, until none does.
     while interpolation == "BEZIER" and add_worst(
             keep, error(np.array([[fc.evaluate(f) for fc in curves] for f in x]), y), tolerance):
         write(keep)
     return int(keep.sum())
+
+
+def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list[int],
+                   pending: list[tuple[str, str, np.ndarray, np.ndarray]], frames: np.ndarray, glob: np.ndarray,
+                   root_pos: np.ndarray, root_arm: np.ndarray, pelvis_rot: np.ndarray, c: np.ndarray,
+                   rest_fix: np.ndarray | None, scale: float, tolerance: float, constant: bool) -> int:
+    """Put keys back into the pending channels' masks until palms (the wrists' hand points) and feet
+    (ankles, toes) stay within `tolerance` metres in the world of the full bake at every frame
+    (`core.key_reduction.keep_effectors`, forward kinematics over the mapped bones); returns the keys
+    added. Only for rigs keyed directly (no controls)."""
+    by_bone = {}
+    for path, _, y, keep in pending:
+        bone, _, prop = path[len('pose.bones["'):].partition('"].')
+        by_bone.setdefault(bone, {})[prop] = (y, keep)
+    slot = {j: k for k, j in enumerate(present)}
+    parents = np.array([-1] + [slot[_present_ancestor(names, j)] for j in present[1:]])
+    k_fix = np.tile(np.eye(3), (len(JOINT_NAMES), 1, 1)) if rest_fix is None else np.asarray(rest_fix, float)
+    heads = np.array([np.array(arm.data.bones[names[j]].head_local) for j in present])
+    rest_rot = np.array([np.array(arm.data.bones[names[j]].matrix_local)[:3, :3] for j in present])
+    offsets = np.zeros((len(present), 3))
+    for k in range(1, len(present)):     # rest offsets in the world (G' K^T frame of the parent)
+        a = int(parents[k])
+        offsets[k] = k_fix[present[a]].T @ (scale * c @ (heads[k] - heads[a]))
+    rotations, to_rotation, keep = {}, {}, {}
+    for k, j in enumerate(present):
+        bone = arm.pose.bones[names[j]]
+        prop = next(p for p in by_bone[bone.name] if p.startswith("rotation_"))
+        y, keep[k] = by_bone[bone.name][prop]
+        rotations[k] = y
+        basis = rotation_matrices(prop, y[:1], bone.rotation_mode)[0]
+        if k == 0:   # the pelvis: its world rotation G'_0 = W P R D_0^T, P found from the first frame
+            w_rot = world_rotation_scale(arm)[0]
+            p = pelvis_rot[0] @ basis.T
+            d0 = c @ rest_rot[0]
+            to_rotation[k] = (lambda v, prop=prop, mode=bone.rotation_mode, left=w_rot @ p, right=d0.T:
+                              left @ rotation_matrices(prop, v, mode) @ right)
+        else:        # the others: relative to the parent's, D_j R D_j^T
+            d = c @ rest_rot[k]
+            to_rotation[k] = (lambda v, prop=prop, mode=bone.rotation_mode, d=d:
+                              d @ rotation_matrices(prop, v, mode) @ d.T)
+    root_vals, keep_root = by_bone[names[0]]["location"]
+    fit = np.linalg.lstsq(np.c_[root_vals, np.ones(len(root_vals))], np.asarray(root_pos, float), rcond=None)[0]
+    effectors: dict[int, np.ndarray] = {}
+    for joint in ("L_Ankle", "R_Ankle", "L_Foot", "R_Foot", "L_Hand", "R_Hand"):
+        if JOINT_INDEX[joint] in slot:
+            effectors[slot[JOINT_INDEX[joint]]] = np.zeros(3)
+    for wrist, hand in (("L_Wrist", "L_Hand"), ("R_Wrist", "R_Hand")):
+        w = JOINT_INDEX[wrist]
+        if w in slot and JOINT_INDEX[hand] not in slot:   # no palm bone: a third of the forearm past the wrist
+            a = present[int(parents[slot[w]])]
+            effectors[slot[w]] = k_fix[w].T @ (k_fix[a] @ offsets[slot[w]]) / 3.0
+    return keep_effectors(frames, rotations, to_rotation, root_vals, lambda v: np.c_[v, np.ones(len(v))] @ fit,
+                          parents, offsets, effectors, 0.99 * tolerance, keep, keep_root, constant)   # float32 keys
 
 
 def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
@@ -413,7 +485,8 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                 controls: list[str | None] | tuple[str | None, ...] = (),
                 switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = (),
                 ik_controls: list[str | None] | tuple[str | None, ...] = (),
-                poles: list[str | None] | tuple[str | None, ...] = ()) -> bpy.types.Action:
+                poles: list[str | None] | tuple[str | None, ...] = (),
+                effector_tolerance: float = 0.0) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -426,7 +499,10 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     joint, `find_rig(arm).controls`) and `switches` ((bone, property, FK value)): key those controls
     instead of the mapped bones, with the switches keyed to FK (see the module docstring). `ik_controls`
     and `poles` (per joint, `find_rig(arm).ik_controls` / `poles`): IK controls keyed onto the same pose,
-    so switching to IK shows the baked motion ("IK snap", see the module docstring)."""
+    so switching to IK shows the baked motion ("IK snap", see the module docstring).
+    `effector_tolerance` (metres, 0: off): with reduction, keys go back until palms and feet stay that
+    close to the full bake's in the world (`_effector_keys`; linear or constant keys on rigs keyed
+    directly); ``couch_effector_keys`` holds how many it added."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
@@ -513,22 +589,32 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     bag = action_ensure_channelbag_for_slot(action, slot)
     frames = np.arange(frame_start, frame_start + t, dtype=np.float64)
     counts = [0, 0]
+    pending: list[tuple[str, str, np.ndarray, np.ndarray]] = []    # (path, group, values, keys to keep)
 
     def key(path: str, values: np.ndarray, group: str) -> None:
         prop = path.rpartition(".")[2]
-        curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(values.shape[1])]
         # The values as the F-curves store them (float32): the bound is against what a full bake keys.
         y = values.astype(np.float32).astype(np.float64)
-        counts[0] += _reduce_channel(curves, frames, y, interpolation,
-                                     channel_bound(prop, angle_tolerance, distance_tolerance),
-                                     channel_error(prop, w_scale), first_share(prop))
-        counts[1] += t * values.shape[1]
+        pending.append((path, group, y, _channel_keys(frames, y, interpolation,
+                                                     channel_bound(prop, angle_tolerance, distance_tolerance),
+                                                     channel_error(prop, w_scale), first_share(prop))))
 
     for n, q, loc in channels:
         path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, q)
         key(f'pose.bones["{n}"].{path}', values, n)
         if loc is not None:
             key(f'pose.bones["{n}"].location', loc, n)
+    if effector_tolerance > 0 and not any(controls) and interpolation != "BEZIER" and t >= 3:
+        action["couch_effector_keys"] = _effector_keys(arm, names, present, pending, frames, glob, root_pos,
+                                                       root_arm, pelvis_rot, c, rest_fix, w_scale,
+                                                       effector_tolerance, interpolation == "CONSTANT")
+    for path, group, y, keep in pending:
+        prop = path.rpartition(".")[2]
+        curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(y.shape[1])]
+        counts[0] += _reduce_channel(curves, frames, y, interpolation,
+                                     channel_bound(prop, angle_tolerance, distance_tolerance),
+                                     channel_error(prop, w_scale), first_share(prop), keep)
+        counts[1] += t * y.shape[1]
     for bone, prop, value in switches if any(controls) else ():
         fc = bag.fcurves.new(f'pose.bones["{bone}"]["{prop}"]', index=0, group_name=bone)
         _write_keys(fc, frames[:1], np.array([value]), "CONSTANT")

@@ -634,7 +634,8 @@ def curve_options(s: Any) -> dict[str, Any]:
     on = bool(s.key_reduce)
     return {"interpolation": str(s.key_interpolation),
             "angle_tolerance": float(s.key_angle_tolerance) if on else 0.0,
-            "distance_tolerance": float(s.key_distance_tolerance) if on else 0.0}
+            "distance_tolerance": float(s.key_distance_tolerance) if on else 0.0,
+            "effector_tolerance": float(s.key_effector_tolerance) if on else 0.0}
 
 
 def _keys_note(actions: list[bpy.types.Action]) -> str:

@@ -202,6 +202,7 @@ class VIEW3D_PT_couch_options(_SubPanel, bpy.types.Panel):
         sub.active = s.key_reduce
         sub.prop(s, "key_angle_tolerance")
         sub.prop(s, "key_distance_tolerance")
+        sub.prop(s, "key_effector_tolerance")
         path = weights_path(context)
         if path != DEFAULT_WEIGHTS:
             _hint(layout, f"Weights: {path.name} (from the preferences)")

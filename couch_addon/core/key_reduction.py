@@ -16,6 +16,10 @@ back, on all its curves, at the worst frame of each stretch that leaves the boun
 Bezier curves depend on Blender's handles, so the add-on refines that start against Blender's
 own evaluation the same way (`blender/bake.py`, `edit_curves`).
 
+A per-channel bound is per bone: errors add up along a limb and grow with its length. With an
+effector bound, `keep_effectors` then puts keys back until forward kinematics of the curves as
+keyed keeps the palms and feet within a distance (e.g. 5 mm) of the full bake's at every frame.
+
 numpy only (no bpy).
 """
 
@@ -172,3 +176,110 @@ def keep_channel(x: np.ndarray, y: np.ndarray, tolerance: float, error: Error, c
     while add_worst(keep, error(_played(x, y, keep, constant), y), tolerance):
         pass
     return keep
+
+
+# ------------------------------------------------------------------ end-effector bound
+
+def played_values(x: np.ndarray, y: np.ndarray, keep: np.ndarray, constant: bool = False) -> np.ndarray:
+    """What curves y (N, C) keyed only at `keep` (N, C) play at the times x (linear or stepped)."""
+    return _played(np.asarray(x, float), _as_channels(y), keep, constant)
+
+
+def _axis(axis: str, angle: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    o, z = np.ones_like(angle), np.zeros_like(angle)
+    rows = {"X": [[o, z, z], [z, c, -s], [z, s, c]], "Y": [[c, z, s], [z, o, z], [-s, z, c]],
+            "Z": [[c, -s, z], [s, c, z], [z, z, o]]}[axis]
+    return np.moveaxis(np.array(rows), [0, 1], [-2, -1])
+
+
+def rotation_matrices(prop: str, values: np.ndarray, order: str = "XYZ") -> np.ndarray:
+    """The rotations (N, 3, 3) a pose bone plays from its channel `prop`'s values (N, C), as Blender
+    reads them: quaternions normalised, Euler angles in `order` (the first axis applied first),
+    axis-angle (angle, axis) with the axis normalised."""
+    from .skeleton import quat_to_matrix
+
+    v = np.asarray(values, float)
+    if prop == "rotation_quaternion":
+        return quat_to_matrix(v)
+    if prop == "rotation_axis_angle":
+        return quat_to_matrix(_axis_angle_quat(v))
+    if prop == "rotation_euler":
+        out = np.tile(np.eye(3), (len(v), 1, 1))
+        for axis in order:
+            out = _axis(axis, v[:, "XYZ".index(axis)]) @ out
+        return out
+    raise ValueError(f"not a rotation channel: {prop}")
+
+
+def _fk(rel: np.ndarray, root: np.ndarray, parents: np.ndarray, offsets: np.ndarray, tips: np.ndarray
+        ) -> np.ndarray:
+    """Joint positions (N, J, 3) and tip points (N, J, 3) of rotations rel (N, J, 3, 3) (joint 0's
+    world rotation, the others relative to their parent) from root positions (N, 3): joint j at its
+    parent plus the parent's rotation times offsets[j]; tip j at joint j plus its rotation times tips[j]."""
+    n, j_count = rel.shape[:2]
+    glob = np.empty_like(rel)
+    pos = np.empty((n, j_count, 3))
+    glob[:, 0], pos[:, 0] = rel[:, 0], root
+    for j in range(1, j_count):
+        p = int(parents[j])
+        glob[:, j] = glob[:, p] @ rel[:, j]
+        pos[:, j] = pos[:, p] + glob[:, p] @ offsets[j]
+    return pos + np.einsum("njab,jb->nja", glob, tips)
+
+
+def keep_effectors(x: np.ndarray, rotations: dict[int, np.ndarray], to_rotation: dict[int, Callable[[np.ndarray],
+                   np.ndarray]], root: np.ndarray, to_root: Callable[[np.ndarray], np.ndarray], parents: np.ndarray,
+                   offsets: np.ndarray, effectors: dict[int, np.ndarray], tolerance: float,
+                   keep: dict[int, np.ndarray], keep_root: np.ndarray, constant: bool = False) -> int:
+    """Put keys back into the per-channel masks `keep` (joint -> (N, C)) and `keep_root` (N, 3) until
+    the end effectors of the curves as keyed stay within `tolerance` (metres) of the full curves'
+    at every sample; returns the keys added.
+
+    A channel's bound is per bone, so small rotation errors add up along a limb (0.05 deg on each of
+    six bones from the pelvis is about 2 mm at the hand, and more on a rig scaled up): this bounds what
+    the animator sees, the palms and feet. The pose is forward kinematics of the channels: joint j's
+    values rotations[j] (N, C) (a joint without values stays at rest relative to its parent) map to its
+    rotation relative to its parent by to_rotation[j] (values -> (N, 3, 3); joint 0: its world
+    rotation), the root location channel `root` (N, 3) to world positions by `to_root`; joint j sits at
+    its parent plus the parent's rotation times offsets[j]; effector j is the point effectors[j] (3,)
+    in joint j's frame. Where a run of samples leaves the bound, keys go back at its worst sample on
+    every channel of the chain from the root to the worst effector there, until none does."""
+    x = np.asarray(x, float)
+    n, j_count = len(x), len(parents)
+    eff = sorted(effectors)
+    tips = np.zeros((j_count, 3))
+    for j in eff:
+        tips[j] = effectors[j]
+    chains = {}
+    for j in eff:
+        chain, k = [], j
+        while k >= 0:
+            chain.append(k)
+            k = int(parents[k]) if k > 0 else -1
+        chains[j] = [c for c in chain if c in rotations]
+
+    def pose(played: bool) -> np.ndarray:
+        rel = np.tile(np.eye(3), (n, j_count, 1, 1))
+        for j, values in rotations.items():
+            rel[:, j] = to_rotation[j](played_values(x, values, keep[j], constant) if played else values)
+        r = to_root(played_values(x, root, keep_root, constant) if played else root)
+        return _fk(rel, r, parents, offsets, tips)[:, eff]
+
+    full = pose(False)
+    added = 0
+    while True:
+        err = np.linalg.norm(pose(True) - full, axis=-1)          # (N, E)
+        worst = err.max(-1)
+        bad = worst > tolerance
+        if not bad.any():
+            return added
+        edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+            t = a + int(np.argmax(worst[a:b]))
+            for e in np.flatnonzero(err[t] > tolerance):
+                for j in chains[eff[int(e)]]:
+                    added += int((~keep[j][t]).sum())
+                    keep[j][t] = True
+            added += int((~keep_root[t]).sum())
+            keep_root[t] = True

@@ -114,3 +114,89 @@ def test_bake_uses_the_chosen_interpolation_and_reduction(addon: Any) -> None:
     assert f"{100 * kept / total:.0f}% of the keys kept" in reports[0][1], reports
     with pytest.raises(ValueError, match="interpolation"):
         edit_curves(action, "SMOOTH")
+
+
+def test_palms_and_feet_bound_on_a_real_bake(addon: Any) -> None:
+    """A 16 s bake on the add-on's rig (an Euler elbow, an axis-angle knee) reduced per bone at 0.5 deg
+    lets the palms and feet drift more than 5 mm (errors add up along the limbs); with the 5 mm palms &
+    feet bound Blender's evaluated
+    palms, ankles and toes stay within 5 mm of the full bake at every frame, with fewer keys than the
+    per-bone default (0.1 deg) and than 0.05 deg."""
+    from couch_addon.blender.bake import use_take
+
+    s = addon
+    ready_scene(s, seconds=16.0)
+    assert bpy.ops.couch.create_body() == {"FINISHED"}
+    arm = s.armature
+    arm.pose.bones["L_Elbow"].rotation_mode = "YXZ"            # Euler and axis-angle bones on the chains
+    arm.pose.bones["R_Knee"].rotation_mode = "AXIS_ANGLE"
+    ends = ("L_Hand", "R_Hand", "L_Ankle", "R_Ankle", "L_Foot", "R_Foot")
+
+    def positions(action: bpy.types.Action) -> np.ndarray:
+        use_take(arm, action)
+        m = np.array(arm.matrix_world)
+        out = []
+        for f in range(1, 481):
+            bpy.context.scene.frame_set(f)
+            out.append([np.array(arm.pose.bones[b].head) @ m[:3, :3].T + m[:3, 3] for b in ends])
+        return np.array(out)
+
+    s.key_reduce = False
+    assert bpy.ops.couch.bake() == {"FINISHED"}
+    full = positions(arm.animation_data.action)
+    results = {}
+    for label, angle, bound in (("0.05 deg", 0.05, 0.0), ("0.1 deg (default)", 0.1, 0.0),
+                                ("0.5 deg", 0.5, 0.0), ("0.5 deg + 5 mm", 0.5, 0.005)):
+        s.key_reduce, s.key_angle_tolerance, s.key_effector_tolerance = True, math.radians(angle), bound
+        assert bpy.ops.couch.bake() == {"FINISHED"}
+        action = arm.animation_data.action
+        kept, total = action["couch_keys"]
+        err = float(np.linalg.norm(positions(action) - full, axis=-1).max())
+        results[label] = (kept, total, err, int(action.get("couch_effector_keys", 0)))
+    for label, (kept, total, err, added) in results.items():
+        print(f"{label}: {kept} of {total} keys ({100 * kept / total:.1f} %), palms/feet worst {err * 1000:.2f} mm"
+              f"{f', {added} keys put back for them' if added else ''}")
+    assert results["0.5 deg"][2] > 0.005                     # the per-bone bound alone: the ends drift
+    kept, _, err, added = results["0.5 deg + 5 mm"]
+    assert err <= 0.005 and added > 0
+    assert kept < results["0.1 deg (default)"][0] < results["0.05 deg"][0]
+
+
+def test_palms_and_feet_bound_on_a_mixamo_rig(addon: Any) -> None:
+    """The same bound on a retargeted rig (Mixamo names, rest pose turned onto SMPL's): its palm
+    bones (middle fingers), feet and toes within 5 mm of the full bake where 0.5 deg alone moves
+    them about a centimetre."""
+    from couch_addon.blender.bake import use_take
+    from couch_addon.blender.rig import find_rig
+    from couch_addon.core.skeleton import JOINT_INDEX
+    from tests.couch_addon.blender.test_humanoid_rigs import humanoid_rig
+    from tests.couch_addon.core.test_retarget_map import MIXAMO
+
+    s = addon
+    ready_scene(s, seconds=12.0)
+    arm = humanoid_rig(MIXAMO, name="Mix")
+    s.armature = arm
+    info = find_rig(arm)
+    ends = [*info.palms, *(info.bone_names[JOINT_INDEX[j]] for j in ("L_Ankle", "R_Ankle", "L_Foot", "R_Foot"))]
+
+    def positions() -> np.ndarray:
+        use_take(arm, arm.animation_data.action)
+        m = np.array(arm.matrix_world)
+        out = []
+        for f in range(1, 361):
+            bpy.context.scene.frame_set(f)
+            out.append([np.array(arm.pose.bones[b].head) @ m[:3, :3].T + m[:3, 3] for b in ends])
+        return np.array(out)
+
+    s.key_reduce = False
+    assert bpy.ops.couch.bake() == {"FINISHED"}
+    full = positions()
+    errors = []
+    for bound in (0.0, 0.005):
+        s.key_reduce, s.key_angle_tolerance, s.key_effector_tolerance = True, math.radians(0.5), bound
+        assert bpy.ops.couch.bake() == {"FINISHED"}
+        errors.append(float(np.linalg.norm(positions() - full, axis=-1).max()))
+        kept, total = arm.animation_data.action["couch_keys"]
+        print(f"mixamo 0.5 deg{' + 5 mm' if bound else ''}: {kept} of {total} keys, palms/feet worst "
+              f"{errors[-1] * 1000:.2f} mm")
+    assert errors[0] > 0.005 and errors[1] <= 0.005

@@ -82,3 +82,56 @@ def test_channel_errors_and_bounds() -> None:
     assert math.isclose(channel_error("location", 0.01)(np.zeros((1, 3)), np.array([[3.0, 4.0, 0.0]]))[0], 0.05)
     assert channel_bound("rotation_euler", 0.1, 0.001) == 0.1 and channel_bound("location", 0.1, 0.001) == 0.001
     assert channel_bound("scale", 0.1, 0.001) == 0.0
+
+
+def test_effector_bound_by_forward_kinematics() -> None:
+    """A random smooth motion on the SMPL body: per-bone reduction at 1 deg moves the hands and feet
+    centimetres; keep_effectors puts keys back until FK of the curves as keyed keeps them within 5 mm
+    of the full motion (checked with the skeleton's own FK), keeping far fewer keys than every frame."""
+    from couch_addon.core.key_reduction import channel_error, keep_channel, keep_effectors, played_values
+    from couch_addon.core.skeleton import (
+        JOINT_INDEX,
+        PARENTS,
+        forward_kinematics,
+        make_body,
+        matrix_to_quat,
+        quat_to_matrix,
+    )
+
+    body = make_body(1.75)
+    rng = np.random.default_rng(4)
+    n = 150
+    x = np.arange(n, dtype=float)
+    knots = rng.normal(0.0, 0.5, (6, 24, 3))
+    t = np.linspace(0, 5, n)
+    aa = np.stack([np.stack([np.interp(t, np.arange(6), knots[:, j, a]) for a in range(3)], -1)
+                   for j in range(24)], 1)
+    from couch_addon.core.skeleton import axis_angle_to_matrix
+
+    quats = matrix_to_quat(axis_angle_to_matrix(aa))
+    for j in range(24):                        # sign-continuous, as the bake keys them
+        for f in range(1, n):
+            if np.dot(quats[f, j], quats[f - 1, j]) < 0:
+                quats[f, j] *= -1
+    root = np.stack([np.linspace(0, 2, n), np.sin(t), 0.9 + 0.05 * np.cos(t)], -1)
+    angle = np.radians(1.0)
+    keep = {j: keep_channel(x, quats[:, j], angle, channel_error("rotation_quaternion")) for j in range(24)}
+    keep_root = keep_channel(x, root, 0.001, channel_error("location"))
+    ends = [JOINT_INDEX[j] for j in ("L_Hand", "R_Hand", "L_Foot", "R_Foot", "L_Ankle", "R_Ankle")]
+
+    def ends_of(k: dict[int, np.ndarray], kr: np.ndarray) -> np.ndarray:
+        local = np.stack([quat_to_matrix(played_values(x, quats[:, j], k[j])) for j in range(24)], 1)
+        return forward_kinematics(local, played_values(x, root, kr), body.offsets)[1][:, ends]
+
+    full = forward_kinematics(quat_to_matrix(quats), root, body.offsets)[1][:, ends]
+    before = np.linalg.norm(ends_of(keep, keep_root) - full, axis=-1).max()
+    keys_before = sum(int(k.sum()) for k in keep.values()) + int(keep_root.sum())
+    added = keep_effectors(x, {j: quats[:, j] for j in range(24)}, {j: quat_to_matrix for j in range(24)}, root,
+                           lambda v: v, np.asarray(PARENTS), body.offsets, {e: np.zeros(3) for e in ends}, 0.005,
+                           keep, keep_root)
+    after = np.linalg.norm(ends_of(keep, keep_root) - full, axis=-1).max()
+    keys_after = sum(int(k.sum()) for k in keep.values()) + int(keep_root.sum())
+    print(f"1 deg per bone: ends {before * 1000:.1f} mm, {keys_before} keys; + 5 mm bound: {after * 1000:.2f} mm, "
+          f"{keys_after} keys of {24 * 4 * n + 3 * n}")
+    assert before > 0.01 and after <= 0.005
+    assert added == keys_after - keys_before > 0 and keys_after < 0.5 * (24 * 4 * n + 3 * n)
