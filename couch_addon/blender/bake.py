@@ -215,34 +215,42 @@ def _rigid_parents(arm: bpy.types.Object, deps: dict[str, frozenset[str]], order
     rank = {c: k for k, c in enumerate(order)}
     nearest = {c: max(deps[c], key=rank.__getitem__) if deps[c] else None for c in order}
 
-    def offsets() -> dict[str, np.ndarray | None]:
+    def offsets() -> tuple[dict[str, np.ndarray | None], dict[str, np.ndarray | None]]:
+        """Each control's parent pose relative to its nearest keyed control, and absolute."""
         view_layer.update()
-        out: dict[str, np.ndarray | None] = {}
+        rel: dict[str, np.ndarray | None] = {}
+        absolute: dict[str, np.ndarray | None] = {}
         for c in order:
             parent, u = pose[c].parent, nearest[c]
             if parent is None:
-                out[c] = None
+                rel[c] = absolute[c] = None
                 continue
             p = np.array(parent.matrix)
-            out[c] = p if u is None else np.linalg.inv(np.array(pose[u].matrix)) @ p
-        return out
+            absolute[c] = p
+            rel[c] = p if u is None else np.linalg.inv(np.array(pose[u].matrix)) @ p
+        return rel, absolute
 
     saved = {c: pose[c].matrix_basis.copy() for c in order}
-    base = offsets()
-    rigid = set(order)
+    base, base_abs = offsets()
+    rigid, fixed = set(order), set(order)
     rng = np.random.default_rng(0)
     try:
         for _ in range(2):
             for c in order:
                 axis = Vector(rng.normal(size=3)).normalized()
-                pose[c].matrix_basis = Matrix.Rotation(float(rng.uniform(0.3, 0.8)), 4, axis)
-            trial = offsets()
+                pose[c].matrix_basis = (Matrix.Translation(Vector(rng.normal(0.0, 0.2, 3)))
+                                        @ Matrix.Rotation(float(rng.uniform(0.3, 0.8)), 4, axis))
+            trial, trial_abs = offsets()
             rigid = {c for c in rigid if base[c] is None or np.allclose(trial[c], base[c], atol=1e-5)}
+            # A parent that no keyed control moves (an IK control under the rig's root): fixed.
+            fixed = {c for c in fixed if base_abs[c] is not None and np.allclose(trial_abs[c], base_abs[c], atol=1e-5)}
     finally:
         for c, m in saved.items():
             pose[c].matrix_basis = m
         view_layer.update()
-    return {c: (nearest[c], base[c]) for c in order if c in rigid}
+    out: dict[str, tuple[str | None, np.ndarray | None]] = {c: (None, base_abs[c]) for c in order if c in fixed}
+    out.update({c: (nearest[c], base[c]) for c in order if c in rigid and c not in fixed})
+    return out
 
 
 def _pole_targets(upper: np.ndarray, middle: np.ndarray, lower: np.ndarray, rest_upper: np.ndarray,
