@@ -55,8 +55,8 @@ pose: `hand_ik`, `foot_ik` and `toe_ik` are targets like the FK controls (each k
 to its `ORG-` bone, rotation and location keyed), and the poles (`upper_arm_ik_target`,
 `thigh_ik_target`, location keyed, `pole_vector` keyed on) sit off the elbow / knee on the side the
 FK limb bends to, as far as at rest. Wrists, ankles, toes and palms then match FK within a
-millimetre; elbows and knees within about 2.5 cm (the IK chain bends about its own hinge axis, the
-motion about any).
+millimetre; elbows and knees within about 2.5 cm: the IK chain bends in the FK plane exactly, but
+Blender's IK solver shortens Rigify's stretchy IK bones (`ik_stretch` 0.1) by about 1.3 % there.
 
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /

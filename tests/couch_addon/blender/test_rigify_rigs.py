@@ -201,8 +201,8 @@ def test_ik_controls_snap_to_the_fk_bake(rigify: Any, variant: str) -> None:
     print(f"rigify IK snap ({variant}): wrists/ankles/toes/palms IK vs FK worst {err[:, :8].max() * 1000:.2f} mm; "
           f"elbow/knee worst {err[:, 8:].max() * 1000:.1f} mm over {len(frames)} frames")
     assert err[:, :8].max() < 0.01, (ends[int(err[:, :8].max(0).argmax())], float(err.max()))
-    # Elbows and knees: the IK chain bends about its own hinge axis, the FK pose about any: the pole in
-    # the FK bend plane leaves them up to ~2.4 cm off (the ends above are exact).
+    # Elbows and knees: in the FK bend plane, but Blender's IK solver shortens Rigify's stretchy IK
+    # bones by ~1.3 %: up to ~2.4 cm off (the ends above are exact).
     assert err[:, 8:].max() < 0.03, float(err[:, 8:].max())
     # Without the IK controls keyed the IK pose is elsewhere: the check can fail.
     for c in {c for c in info.ik_controls + info.poles if c}:
