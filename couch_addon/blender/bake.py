@@ -50,6 +50,14 @@ moves rigidly with one other control (found by posing the controls at random) ne
 and is solved for all frames at once. Controls that depend on no other (Rigify's `torso`) get
 location keys too; the rest rotation keys only.
 
+IK snap (Rigify). The IK controls get keys too, so that switching a limb's IK/FK to IK shows the same
+pose: `hand_ik`, `foot_ik` and `toe_ik` are targets like the FK controls (each keeps its rest relation
+to its `ORG-` bone, rotation and location keyed), and the poles (`upper_arm_ik_target`,
+`thigh_ik_target`, location keyed, `pole_vector` keyed on) sit off the elbow / knee on the side the
+FK limb bends to, as far as at rest. Wrists, ankles, toes and palms then match FK within a
+millimetre; elbows and knees within about 2.5 cm: the IK chain bends in the FK plane exactly, but
+Blender's IK solver shortens Rigify's stretchy IK bones (`ik_stretch` 0.1) by about 1.3 % there.
+
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
 `distance_tolerance` above 0, key reduction (`core/key_reduction.py`): every bone's rotation stays
@@ -67,8 +75,16 @@ import numpy as np
 from bpy_extras.anim_utils import action_ensure_channelbag_for_slot
 from mathutils import Euler, Matrix, Quaternion, Vector
 
-from ..core.key_reduction import add_worst, channel_bound, channel_error, first_share, keep_channel
-from ..core.skeleton import JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
+from ..core.key_reduction import (
+    add_worst,
+    channel_bound,
+    channel_error,
+    first_share,
+    keep_channel,
+    keep_effectors,
+    rotation_matrices,
+)
+from ..core.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
 from .rig import find_rig, rest_frame, world_rotation_scale
 
 BAKE_PROPERTY = "couch_bake"
@@ -199,37 +215,73 @@ def _rigid_parents(arm: bpy.types.Object, deps: dict[str, frozenset[str]], order
     rank = {c: k for k, c in enumerate(order)}
     nearest = {c: max(deps[c], key=rank.__getitem__) if deps[c] else None for c in order}
 
-    def offsets() -> dict[str, np.ndarray | None]:
+    def offsets() -> tuple[dict[str, np.ndarray | None], dict[str, np.ndarray | None]]:
+        """Each control's parent pose relative to its nearest keyed control, and absolute."""
         view_layer.update()
-        out: dict[str, np.ndarray | None] = {}
+        rel: dict[str, np.ndarray | None] = {}
+        absolute: dict[str, np.ndarray | None] = {}
         for c in order:
             parent, u = pose[c].parent, nearest[c]
             if parent is None:
-                out[c] = None
+                rel[c] = absolute[c] = None
                 continue
             p = np.array(parent.matrix)
-            out[c] = p if u is None else np.linalg.inv(np.array(pose[u].matrix)) @ p
-        return out
+            absolute[c] = p
+            rel[c] = p if u is None else np.linalg.inv(np.array(pose[u].matrix)) @ p
+        return rel, absolute
 
     saved = {c: pose[c].matrix_basis.copy() for c in order}
-    base = offsets()
-    rigid = set(order)
+    base, base_abs = offsets()
+    rigid, fixed = set(order), set(order)
     rng = np.random.default_rng(0)
     try:
         for _ in range(2):
             for c in order:
                 axis = Vector(rng.normal(size=3)).normalized()
-                pose[c].matrix_basis = Matrix.Rotation(float(rng.uniform(0.3, 0.8)), 4, axis)
-            trial = offsets()
+                pose[c].matrix_basis = (Matrix.Translation(Vector(rng.normal(0.0, 0.2, 3)))
+                                        @ Matrix.Rotation(float(rng.uniform(0.3, 0.8)), 4, axis))
+            trial, trial_abs = offsets()
             rigid = {c for c in rigid if base[c] is None or np.allclose(trial[c], base[c], atol=1e-5)}
+            # A parent that no keyed control moves (an IK control under the rig's root): fixed.
+            fixed = {c for c in fixed if base_abs[c] is not None and np.allclose(trial_abs[c], base_abs[c], atol=1e-5)}
     finally:
         for c, m in saved.items():
             pose[c].matrix_basis = m
         view_layer.update()
-    return {c: (nearest[c], base[c]) for c in order if c in rigid}
+    out: dict[str, tuple[str | None, np.ndarray | None]] = {c: (None, base_abs[c]) for c in order if c in fixed}
+    out.update({c: (nearest[c], base[c]) for c in order if c in rigid and c not in fixed})
+    return out
 
 
-def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]]
+def _pole_targets(upper: np.ndarray, middle: np.ndarray, lower: np.ndarray, rest_upper: np.ndarray,
+                  rest_middle: np.ndarray, rest_lower: np.ndarray, rest_pole: np.ndarray) -> np.ndarray:
+    """Pose-space matrices (T, 4, 4) for an IK pole: off the middle joint's head, on the side the limb
+    bends to, as far as at rest (where Rigify puts it in the limb's plane), so an IK chain aimed at it
+    bends in the FK pose's plane. A limb almost straight has no plane: the rest pole offset turned
+    with the upper bone then."""
+    def plane_offset(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+        axis = c - a
+        axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
+        off = (b - a) - np.sum((b - a) * axis, -1, keepdims=True) * axis
+        return off
+
+    rest_dir = rest_pole[:3, 3] - rest_middle[:3, 3]
+    distance = float(np.linalg.norm(rest_dir))
+    bend = plane_offset(upper[:, :3, 3], middle[:, :3, 3], lower[:, :3, 3])
+    turn = upper[:, :3, :3] @ rest_upper[:3, :3].T
+    fallback = turn @ rest_dir
+    size = np.linalg.norm(bend, axis=-1, keepdims=True)
+    rest_size = np.linalg.norm(plane_offset(rest_upper[:3, 3], rest_middle[:3, 3], rest_lower[:3, 3]))
+    straight = size < 0.05 * max(float(rest_size), 1e-3)
+    direction = np.where(straight, fallback / max(distance, 1e-9), bend / np.maximum(size, 1e-9))
+    out = np.tile(np.eye(4), (len(upper), 1, 1))
+    out[:, :3, :3] = turn @ rest_pole[:3, :3]
+    out[:, :3, 3] = middle[:, :3, 3] + distance * direction
+    return out
+
+
+def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]],
+                    located: set[str] | frozenset[str] = frozenset()
                     ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """Each control's basis rotation (T, 4) and, for the controls nothing keyed moves, location (T, 3)
     that put it on its pose-space target (T, 4, 4). Controls whose parent moves rigidly with one other
@@ -239,7 +291,8 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
     so it cannot override the pose being solved."""
     pose = arm.pose.bones
     for bone, prop, value in switches:
-        pose[bone][prop] = value
+        old = pose[bone].get(prop)
+        pose[bone][prop] = bool(value) if isinstance(old, bool) else value   # Rigify's pole_vector is a bool
     ad = arm.animation_data
     saved = (ad.action, ad.action_slot) if ad is not None else (None, None)
     if ad is not None and ad.action is not None:
@@ -275,7 +328,7 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
                 view_layer.update()
                 for c in group:
                     pose[c].matrix = Matrix(targets[c][t].tolist())
-                    if c not in roots:
+                    if c not in roots and c not in located:
                         pose[c].location = (0.0, 0.0, 0.0)
                     basis[c][t] = np.array(pose[c].matrix_basis)
     finally:
@@ -286,7 +339,7 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
     out: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
     for c in controls:
         out[c] = (matrix_to_quat(basis[c][:, :3, :3] / np.linalg.norm(basis[c][:, :3, :3], axis=1, keepdims=True)),
-                  basis[c][:, :3, 3].copy() if c in roots else None)
+                  basis[c][:, :3, 3].copy() if c in roots or c in located else None)
     return out
 
 
@@ -306,24 +359,88 @@ def _write_keys(fc: bpy.types.FCurve, x: np.ndarray, y: np.ndarray, interpolatio
     fc.update()
 
 
+def _channel_keys(x: np.ndarray, y: np.ndarray, interpolation: str, tolerance: float,
+                  error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float) -> np.ndarray:
+    """The keys (N, C) one channel's curves keep to stay within `tolerance` played linear or stepped
+    (`core.key_reduction.keep_channel`; every key with no tolerance)."""
+    if tolerance <= 0 or len(x) < 3:
+        return np.ones(y.shape, bool)
+    return keep_channel(x, y, tolerance, error, constant=interpolation == "CONSTANT", share=share)
+
+
 def _reduce_channel(curves: list[bpy.types.FCurve], x: np.ndarray, y: np.ndarray, interpolation: str,
-                    tolerance: float, error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float) -> int:
+                    tolerance: float, error: Callable[[np.ndarray, np.ndarray], np.ndarray], share: float,
+                    keep: np.ndarray | None = None) -> int:
     """Key one channel's values y (N, C) at times x on its C curves with as few keys as keep it within
-    `tolerance` by `error` at every sample (`core.key_reduction.keep_channel`); returns the keys written."""
+    `tolerance` by `error` at every sample (or the keys `keep` (N, C) chosen already); returns the
+    keys written."""
     def write(keep: np.ndarray) -> None:
         for i, fc in enumerate(curves):
             _write_keys(fc, x[keep[:, i]], y[keep[:, i], i], interpolation)
 
-    if tolerance <= 0 or len(x) < 3:
-        write(np.ones(y.shape, bool))
-        return y.size
-    keep = keep_channel(x, y, tolerance, error, constant=interpolation == "CONSTANT", share=share)
+    if keep is None:
+        keep = _channel_keys(x, y, interpolation, tolerance, error, share)
     write(keep)
+    if keep.all():
+        return y.size
     # Bezier handles overshoot where a straight segment was enough: keys back there, until none does.
     while interpolation == "BEZIER" and add_worst(
             keep, error(np.array([[fc.evaluate(f) for fc in curves] for f in x]), y), tolerance):
         write(keep)
     return int(keep.sum())
+
+
+def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list[int],
+                   pending: list[tuple[str, str, np.ndarray, np.ndarray]], frames: np.ndarray, glob: np.ndarray,
+                   root_pos: np.ndarray, root_arm: np.ndarray, pelvis_rot: np.ndarray, c: np.ndarray,
+                   rest_fix: np.ndarray | None, scale: float, tolerance: float, constant: bool) -> int:
+    """Put keys back into the pending channels' masks until palms (the wrists' hand points) and feet
+    (ankles, toes) stay within `tolerance` metres in the world of the full bake at every frame
+    (`core.key_reduction.keep_effectors`, forward kinematics over the mapped bones); returns the keys
+    added. Only for rigs keyed directly (no controls)."""
+    by_bone = {}
+    for path, _, y, keep in pending:
+        bone, _, prop = path[len('pose.bones["'):].partition('"].')
+        by_bone.setdefault(bone, {})[prop] = (y, keep)
+    slot = {j: k for k, j in enumerate(present)}
+    parents = np.array([-1] + [slot[_present_ancestor(names, j)] for j in present[1:]])
+    k_fix = np.tile(np.eye(3), (len(JOINT_NAMES), 1, 1)) if rest_fix is None else np.asarray(rest_fix, float)
+    heads = np.array([np.array(arm.data.bones[names[j]].head_local) for j in present])
+    rest_rot = np.array([np.array(arm.data.bones[names[j]].matrix_local)[:3, :3] for j in present])
+    offsets = np.zeros((len(present), 3))
+    for k in range(1, len(present)):     # rest offsets in the world (G' K^T frame of the parent)
+        a = int(parents[k])
+        offsets[k] = k_fix[present[a]].T @ (scale * c @ (heads[k] - heads[a]))
+    rotations, to_rotation, keep = {}, {}, {}
+    for k, j in enumerate(present):
+        bone = arm.pose.bones[names[j]]
+        prop = next(p for p in by_bone[bone.name] if p.startswith("rotation_"))
+        y, keep[k] = by_bone[bone.name][prop]
+        rotations[k] = y
+        basis = rotation_matrices(prop, y[:1], bone.rotation_mode)[0]
+        if k == 0:   # the pelvis: its world rotation G'_0 = W P R D_0^T, P found from the first frame
+            w_rot = world_rotation_scale(arm)[0]
+            p = pelvis_rot[0] @ basis.T
+            d0 = c @ rest_rot[0]
+            to_rotation[k] = (lambda v, prop=prop, mode=bone.rotation_mode, left=w_rot @ p, right=d0.T:
+                              left @ rotation_matrices(prop, v, mode) @ right)
+        else:        # the others: relative to the parent's, D_j R D_j^T
+            d = c @ rest_rot[k]
+            to_rotation[k] = (lambda v, prop=prop, mode=bone.rotation_mode, d=d:
+                              d @ rotation_matrices(prop, v, mode) @ d.T)
+    root_vals, keep_root = by_bone[names[0]]["location"]
+    fit = np.linalg.lstsq(np.c_[root_vals, np.ones(len(root_vals))], np.asarray(root_pos, float), rcond=None)[0]
+    effectors: dict[int, np.ndarray] = {}
+    for joint in ("L_Ankle", "R_Ankle", "L_Foot", "R_Foot", "L_Hand", "R_Hand"):
+        if JOINT_INDEX[joint] in slot:
+            effectors[slot[JOINT_INDEX[joint]]] = np.zeros(3)
+    for wrist, hand in (("L_Wrist", "L_Hand"), ("R_Wrist", "R_Hand")):
+        w = JOINT_INDEX[wrist]
+        if w in slot and JOINT_INDEX[hand] not in slot:   # no palm bone: a third of the forearm past the wrist
+            a = present[int(parents[slot[w]])]
+            effectors[slot[w]] = k_fix[w].T @ (k_fix[a] @ offsets[slot[w]]) / 3.0
+    return keep_effectors(frames, rotations, to_rotation, root_vals, lambda v: np.c_[v, np.ones(len(v))] @ fit,
+                          parents, offsets, effectors, 0.99 * tolerance, keep, keep_root, constant)   # float32 keys
 
 
 def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
@@ -374,7 +491,10 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                 info: str = "", rest_fix: np.ndarray | None = None, interpolation: str = "LINEAR",
                 angle_tolerance: float = 0.0, distance_tolerance: float = 0.0,
                 controls: list[str | None] | tuple[str | None, ...] = (),
-                switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = ()) -> bpy.types.Action:
+                switches: list[tuple[str, str, float]] | tuple[tuple[str, str, float], ...] = (),
+                ik_controls: list[str | None] | tuple[str | None, ...] = (),
+                poles: list[str | None] | tuple[str | None, ...] = (),
+                effector_tolerance: float = 0.0) -> bpy.types.Action:
     """Key `local_rot` ((T, J, 4) quaternions or (T, J, 3, 3) matrices, SMPL order) and `root_pos`
     ((T, 3) world pelvis positions) onto `arm` from `frame_start`, as a new action; returns it.
 
@@ -385,7 +505,12 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     `interpolation` and the tolerances (radians, metres; 0: a key on every frame) as in `edit_curves`;
     the action's ``couch_keys`` holds (keys kept, keys of the full bake). `controls` (the FK control per
     joint, `find_rig(arm).controls`) and `switches` ((bone, property, FK value)): key those controls
-    instead of the mapped bones, with the switches keyed to FK (see the module docstring)."""
+    instead of the mapped bones, with the switches keyed to FK (see the module docstring). `ik_controls`
+    and `poles` (per joint, `find_rig(arm).ik_controls` / `poles`): IK controls keyed onto the same pose,
+    so switching to IK shows the baked motion ("IK snap", see the module docstring).
+    `effector_tolerance` (metres, 0: off): with reduction, keys go back until palms and feet stay that
+    close to the full bake's in the world (`_effector_keys`; linear or constant keys on rigs keyed
+    directly); ``couch_effector_keys`` holds how many it added."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
@@ -393,6 +518,7 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     if bone_names is None:
         rig = find_rig(arm)
         bone_names, rest_fix, controls, switches = rig.bone_names, rig.rest_fix, rig.controls, rig.switches
+        ik_controls, poles = rig.ik_controls, rig.poles
     names: list[str | None] = list(bone_names)
     names = (names + [None] * n_joints)[:n_joints]
     missing = [n for n in names if n is not None and n not in arm.data.bones]
@@ -437,10 +563,21 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
             m[:, k, :3, 3] = (m[:, a] @ np.linalg.inv(rest[a]) @ rest[k][:, 3])[:, :3]
         targets = {}
         for k, j in enumerate(present):
-            c = controls[j] if j < len(controls) else None
-            if c and c in arm.pose.bones:
-                targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
-        solved = _solve_controls(arm, targets, list(switches))
+            for table in (controls, ik_controls):
+                c = table[j] if j < len(table) else None
+                if c and c in arm.pose.bones:
+                    targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
+        located = {ik for ik in ik_controls if ik in targets}
+        for k, j in enumerate(present):
+            pole = poles[j] if j < len(poles) else None
+            if pole and pole in arm.pose.bones and 0 < j < len(JOINT_NAMES) - 2 and int(PARENTS[j]) in slot_of:
+                child = next((i for i in range(len(PARENTS)) if PARENTS[i] == j and i in slot_of), None)
+                if child is not None:
+                    targets[pole] = _pole_targets(m[:, slot_of[int(PARENTS[j])]], m[:, k], m[:, slot_of[child]],
+                                                  rest[slot_of[int(PARENTS[j])]], rest[k], rest[slot_of[child]],
+                                                  np.array(arm.data.bones[pole].matrix_local))
+                    located.add(pole)
+        solved = _solve_controls(arm, targets, list(switches), located)
         channels = [(c, _continuous(q), loc) for c, (q, loc) in solved.items()]
 
     action = bpy.data.actions.new(name)
@@ -460,22 +597,32 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     bag = action_ensure_channelbag_for_slot(action, slot)
     frames = np.arange(frame_start, frame_start + t, dtype=np.float64)
     counts = [0, 0]
+    pending: list[tuple[str, str, np.ndarray, np.ndarray]] = []    # (path, group, values, keys to keep)
 
     def key(path: str, values: np.ndarray, group: str) -> None:
         prop = path.rpartition(".")[2]
-        curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(values.shape[1])]
         # The values as the F-curves store them (float32): the bound is against what a full bake keys.
         y = values.astype(np.float32).astype(np.float64)
-        counts[0] += _reduce_channel(curves, frames, y, interpolation,
-                                     channel_bound(prop, angle_tolerance, distance_tolerance),
-                                     channel_error(prop, w_scale), first_share(prop))
-        counts[1] += t * values.shape[1]
+        pending.append((path, group, y, _channel_keys(frames, y, interpolation,
+                                                     channel_bound(prop, angle_tolerance, distance_tolerance),
+                                                     channel_error(prop, w_scale), first_share(prop))))
 
     for n, q, loc in channels:
         path, values = _rotation_keys(arm.pose.bones[n].rotation_mode, q)
         key(f'pose.bones["{n}"].{path}', values, n)
         if loc is not None:
             key(f'pose.bones["{n}"].location', loc, n)
+    if effector_tolerance > 0 and not any(controls) and interpolation != "BEZIER" and t >= 3:
+        action["couch_effector_keys"] = _effector_keys(arm, names, present, pending, frames, glob, root_pos,
+                                                       root_arm, pelvis_rot, c, rest_fix, w_scale,
+                                                       effector_tolerance, interpolation == "CONSTANT")
+    for path, group, y, keep in pending:
+        prop = path.rpartition(".")[2]
+        curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(y.shape[1])]
+        counts[0] += _reduce_channel(curves, frames, y, interpolation,
+                                     channel_bound(prop, angle_tolerance, distance_tolerance),
+                                     channel_error(prop, w_scale), first_share(prop), keep)
+        counts[1] += t * y.shape[1]
     for bone, prop, value in switches if any(controls) else ():
         fc = bag.fcurves.new(f'pose.bones["{bone}"]["{prop}"]', index=0, group_name=bone)
         _write_keys(fc, frames[:1], np.array([value]), "CONSTANT")
