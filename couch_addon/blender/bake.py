@@ -390,6 +390,12 @@ def _reduce_channel(curves: list[bpy.types.FCurve], x: np.ndarray, y: np.ndarray
     return int(keep.sum())
 
 
+# The core's FK of the keyed values is not quite Blender's evaluated pose (float32 keys, Blender's own
+# bone-matrix chain): on a 16 s bake Blender's palms and feet ended 0.13 mm past a 5 mm bound solved at
+# 0.99 of it, so the solve aims at 0.9 of the bound.
+EFFECTOR_MARGIN = 0.9
+
+
 def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list[int],
                    pending: list[tuple[str, str, np.ndarray, np.ndarray]], frames: np.ndarray, glob: np.ndarray,
                    root_pos: np.ndarray, root_arm: np.ndarray, pelvis_rot: np.ndarray, c: np.ndarray,
@@ -440,7 +446,7 @@ def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list
             a = present[int(parents[slot[w]])]
             effectors[slot[w]] = k_fix[w].T @ (k_fix[a] @ offsets[slot[w]]) / 3.0
     return keep_effectors(frames, rotations, to_rotation, root_vals, lambda v: np.c_[v, np.ones(len(v))] @ fit,
-                          parents, offsets, effectors, 0.99 * tolerance, keep, keep_root, constant)   # float32 keys
+                          parents, offsets, effectors, EFFECTOR_MARGIN * tolerance, keep, keep_root, constant)
 
 
 def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
