@@ -26,13 +26,13 @@ from . import sensors
 from .nets import Models
 from .rollout import (
     CONTROL_FADE,
-    CONTROL_FADE_DIST,
     INPUT_CLIP,
     PIVOT_FRAME,
     SEATED_STYLES,
     Motion,
     Scene,
     Track,
+    control_weight,
     is_baseline,
     phase_clock,
     plan_track,
@@ -283,15 +283,14 @@ def _posenet_rest(models: Models) -> Callable[[np.ndarray, np.ndarray], np.ndarr
     where the gating reads no sensor, else the full call with the sensors' entries zero (the same
     numbers either way; `nets.PoseNetRuntime.__call__`)."""
     net = models.posenet
-    try:
-        net.forward_rest(np.zeros((1, _XI.start)), np.zeros((1, net.scene_size), np.float32))
+    if net.gates_on_rest:
         return net.forward_rest
-    except ValueError:
-        def full(x: np.ndarray, scene: np.ndarray) -> np.ndarray:
-            xf = np.zeros((len(x), _IN.size))
-            xf[:, :_XI.start] = x
-            return net(xf, scene=scene)
-        return full
+
+    def full(x: np.ndarray, scene: np.ndarray) -> np.ndarray:
+        xf = np.zeros((len(x), _IN.size))
+        xf[:, :_XI.start] = x
+        return net(xf, scene=scene)
+    return full
 
 
 @dataclass
@@ -319,10 +318,7 @@ class _FrameTables:
         stand = np.array([t.stand_start if t.stand_start is not None else -1 for t in tracks])
         frame = np.arange(total + 1)
         seat_goal = (stand[:, None] < 0) | (frame[None] < stand[:, None] + CONTROL_FADE)
-        weight = np.clip((F.CONTROL_RADIUS - dist) / CONTROL_FADE_DIST, 0.0, 1.0)
-        after = (stand[:, None] >= 0) & (frame[None] >= stand[:, None])
-        weight = np.where(after, weight * np.clip(1.0 - (frame[None] - stand[:, None] + 1) / (CONTROL_FADE + 1), 0.0,
-                                                  1.0), weight)
+        weight = control_weight(frame[None], dist, stand[:, None])
         active = ~np.isnan(contacts[:, None, :, 0]) & (near & seat_goal)[..., None]
         hand = np.zeros((2, F.CONTROL_SIZE), bool)
         for h in range(2):

@@ -194,6 +194,11 @@ class PoseNetRuntime:
         return y[0] if single else y
 
     @property
+    def gates_on_rest(self) -> bool:
+        """Whether every gating input lies outside the sensors (then `forward_rest` applies)."""
+        return self._gate_in_rest is not None
+
+    @property
     def rest_size(self) -> int:
         """How many of X's entries are not sensors (I, E): what `forward_rest` reads."""
         return self.input_size - (self.i_slice.stop - self.i_slice.start) - (self.e_slice.stop - self.e_slice.start)

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from . import features as F
 from . import sensors
@@ -240,15 +241,16 @@ def control_active(i: int, st: State, scene: Scene, track: Track) -> np.ndarray:
     return ~np.isnan(scene.contacts[:, 0]) & near & seat_goal
 
 
-def control_weight(i: int, distance: float, track: Track) -> float:
-    """How much of the control signal PoseNet sees at frame i, the root `distance` m on the ground
-    from the goal: it eases in over CONTROL_FADE_DIST inside CONTROL_RADIUS and out over
-    CONTROL_FADE frames from the stand start. Switched on and off in one frame, the hands' signal
-    appearing or vanishing jerked the head by 60-90 m/s² (issue 12)."""
-    w = _clip((F.CONTROL_RADIUS - distance) / CONTROL_FADE_DIST, 0.0, 1.0)
-    if track.stand_start is not None and i >= track.stand_start:
-        w *= _clip(1.0 - (i - track.stand_start + 1) / (CONTROL_FADE + 1), 0.0, 1.0)
-    return w
+def control_weight(frame: ArrayLike, distance: ArrayLike, stand_start: ArrayLike) -> np.ndarray:
+    """How much of the control signal PoseNet sees at `frame`, the root `distance` m on the ground
+    from the goal (arrays broadcast; `stand_start` < 0: no stand-up): it eases in over
+    CONTROL_FADE_DIST inside CONTROL_RADIUS and out over CONTROL_FADE frames from the stand start.
+    Switched on and off in one frame, the hands' signal appearing or vanishing jerked the head by
+    60-90 m/s² (issue 12). One formula for the single and the batched rollout."""
+    w = np.clip((F.CONTROL_RADIUS - np.asarray(distance, float)) / CONTROL_FADE_DIST, 0.0, 1.0)
+    frame, stand_start = np.asarray(frame), np.asarray(stand_start)
+    fade = np.clip(1.0 - (frame - stand_start + 1) / (CONTROL_FADE + 1), 0.0, 1.0)
+    return np.where((stand_start >= 0) & (frame >= stand_start), w * fade, w)
 
 
 def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndarray,
@@ -268,7 +270,8 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         control = _anchor_control(_mask_control(control, active), st, scene, active)
         if active.any():
             dist = float(np.linalg.norm((track.goal_pos[i] - st.root)[:2]))
-            control = np.asarray(control, np.float64) * control_weight(i, dist, track)
+            stand = -1 if track.stand_start is None else track.stand_start
+            control = np.asarray(control, np.float64) * float(control_weight(i, dist, stand))
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
     if st.net_j is not None:
         j_block = st.net_j

@@ -119,11 +119,8 @@ def test_bake_uses_the_chosen_interpolation_and_reduction(addon: Any) -> None:
 def test_palms_and_feet_bound_on_a_real_bake(addon: Any) -> None:
     """A 16 s bake on the add-on's rig (an Euler elbow, an axis-angle knee) reduced per bone at 0.5 deg
     lets the palms and feet drift more than 5 mm (errors add up along the limbs); with the 5 mm palms &
-    feet bound Blender's evaluated
-    palms, ankles and toes stay within 5 mm of the full bake at every frame, with fewer keys than the
-    per-bone default (0.1 deg) and than 0.05 deg."""
-    from couch_addon.blender.bake import use_take
-
+    feet bound Blender's evaluated palms, ankles and toes stay within 5 mm of the full bake at every
+    frame, with fewer keys than the per-bone default (0.1 deg) and than 0.05 deg."""
     s = addon
     ready_scene(s, seconds=16.0)
     assert bpy.ops.couch.create_body() == {"FINISHED"}
@@ -133,13 +130,7 @@ def test_palms_and_feet_bound_on_a_real_bake(addon: Any) -> None:
     ends = ("L_Hand", "R_Hand", "L_Ankle", "R_Ankle", "L_Foot", "R_Foot")
 
     def positions(action: bpy.types.Action) -> np.ndarray:
-        use_take(arm, action)
-        m = np.array(arm.matrix_world)
-        out = []
-        for f in range(1, 481):
-            bpy.context.scene.frame_set(f)
-            out.append([np.array(arm.pose.bones[b].head) @ m[:3, :3].T + m[:3, 3] for b in ends])
-        return np.array(out)
+        return pose_at_every_frame(arm, action)[1][:, [arm.pose.bones.find(b) for b in ends]]
 
     s.key_reduce = False
     assert bpy.ops.couch.bake() == {"FINISHED"}
@@ -166,7 +157,6 @@ def test_palms_and_feet_bound_on_a_mixamo_rig(addon: Any) -> None:
     """The same bound on a retargeted rig (Mixamo names, rest pose turned onto SMPL's): its palm
     bones (middle fingers), feet and toes within 5 mm of the full bake where 0.5 deg alone moves
     them about a centimetre."""
-    from couch_addon.blender.bake import use_take
     from couch_addon.blender.rig import find_rig
     from couch_addon.core.skeleton import JOINT_INDEX
     from tests.couch_addon.blender.test_humanoid_rigs import humanoid_rig
@@ -180,13 +170,7 @@ def test_palms_and_feet_bound_on_a_mixamo_rig(addon: Any) -> None:
     ends = [*info.palms, *(info.bone_names[JOINT_INDEX[j]] for j in ("L_Ankle", "R_Ankle", "L_Foot", "R_Foot"))]
 
     def positions() -> np.ndarray:
-        use_take(arm, arm.animation_data.action)
-        m = np.array(arm.matrix_world)
-        out = []
-        for f in range(1, 361):
-            bpy.context.scene.frame_set(f)
-            out.append([np.array(arm.pose.bones[b].head) @ m[:3, :3].T + m[:3, 3] for b in ends])
-        return np.array(out)
+        return pose_at_every_frame(arm, arm.animation_data.action)[1][:, [arm.pose.bones.find(b) for b in ends]]
 
     s.key_reduce = False
     assert bpy.ops.couch.bake() == {"FINISHED"}

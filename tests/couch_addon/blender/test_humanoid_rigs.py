@@ -229,25 +229,3 @@ def _palm_pelvis_feet(s: Any, arm: bpy.types.Object, palms: tuple[str, str], fee
     speed = np.linalg.norm(np.diff(seated, axis=0), axis=-1) * fps
     out["feet_speed"] = float(np.median(speed))
     return out
-
-
-@pytest.mark.parametrize("kind", ["mixamo_a_pose_y_axis_cm", "unreal_a_pose_cm_facing_plus_y",
-                                  "auto_rig_pro_a_pose_rolled"])
-def test_full_bake_on_a_humanoid_rig(addon: Any, kind: str) -> None:
-    from tests.couch_addon.blender.test_addon import chair_object
-
-    s = addon
-    names, opts = KINDS[kind]
-    arm = humanoid_rig(names, **opts)
-    s.chair = chair_object(4)
-    s.armature = arm
-    assert bpy.ops.couch.add_start() == {"FINISHED"}
-    assert bpy.ops.couch.add_contacts() == {"FINISHED"}
-    s.seconds, s.contact_lock = 9.0, True
-    assert bpy.ops.couch.bake() == {"FINISHED"}
-    info = find_rig(arm)
-    m = _palm_pelvis_feet(s, arm, info.palms, (names["L_toe"], names["R_toe"]), info.bone_names[0])
-    print(kind, {k: round(v, 4) for k, v in m.items()})
-    assert m["palm_L"] < 0.03 and m["palm_R"] < 0.03, m
-    assert m["on_seat"] == 1.0 and m["pelvis_height"] < 0.08, m
-    assert m["feet_speed"] < 0.02, m

@@ -39,7 +39,9 @@ def _rig(kind: str) -> tuple[bpy.types.Object | None, tuple[str, str], tuple[str
     return humanoid_rig(names, **opts), ("", ""), (names["L_toe"], names["R_toe"])
 
 
-@pytest.mark.parametrize("kind", ["addon", "smpl", "smplx_y_up_cm", "dot_lr_t_pose_rolled", "left_right_a_pose"])
+@pytest.mark.parametrize("kind", ["addon", "smpl", "smplx_y_up_cm", "dot_lr_t_pose_rolled", "left_right_a_pose",
+                                  "mixamo_a_pose_y_axis_cm", "unreal_a_pose_cm_facing_plus_y",
+                                  "auto_rig_pro_a_pose_rolled"])
 def test_full_bake_palms_pelvis_feet(addon: Any, kind: str) -> None:
     s = addon
     arm, palms, toes = _rig(kind)
