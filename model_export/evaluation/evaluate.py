@@ -40,6 +40,7 @@ import argparse
 import json
 import sys
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -251,7 +252,7 @@ def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, 
             key = (str(seq["chair_id"]), round(float(seat[0]), 1))
             gt.setdefault(key, []).append(pts.reshape(-1))
             seats.setdefault(key, seat)
-    gt_spreads, mins, gt_mins = [], [], []
+    gt_spreads, mins, gt_mins, dense_mins, gt_dense_mins = [], [], [], [], []
     for (cid, seat_x), pairs in gt.items():
         p = np.array(pairs)
         if len(p) > 1:
@@ -259,12 +260,48 @@ def contactnet_figures(models: Models, seqs: list[dict[str, Any]], chairs: int, 
             gt_mins += leave_one_out_min_dist(p)
         chair = chair_by_id(cid)
         v, f, _ = chair.mesh()
+        dense = dense_gt_pairs(chair, seat_x, DENSE_GT_PAIRS, seed)
         s = sample_contacts(models, MeshField(v, f), np.zeros(4), 10, seed=seed, seat=seats[(cid, seat_x)])
         for sample in s[~np.isnan(s).any(axis=(1, 2))].reshape(-1, 6):
             mins.append(np.linalg.norm(p - sample, axis=-1).min() / np.sqrt(2) * 100)  # per-hand RMS
+            if len(dense):
+                dense_mins.append(np.linalg.norm(dense - sample, axis=-1).min() / np.sqrt(2) * 100)
+        if len(dense):
+            gt_dense_mins += [float(np.linalg.norm(dense - q, axis=-1).min() / np.sqrt(2) * 100) for q in p]
+    nan = float("nan")
     return {"contactnet_apd_cm": float(np.mean(spreads)), "gt_contact_apd_cm": float(np.mean(gt_spreads)),
             "contactnet_min_dist_cm": float(np.mean(mins)),
-            "gt_contact_min_dist_cm": float(np.mean(gt_mins)) if gt_mins else float("nan")}
+            "gt_contact_min_dist_cm": float(np.mean(gt_mins)) if gt_mins else nan,
+            "contactnet_min_dist_dense_cm": float(np.mean(dense_mins)) if dense_mins else nan,
+            "gt_contact_min_dist_dense_cm": float(np.mean(gt_dense_mins)) if gt_dense_mins else nan,
+            "dense_gt_pairs_per_seat": DENSE_GT_PAIRS}
+
+
+DENSE_GT_PAIRS = 64     # two-handed contact pairs drawn per held-out seat for the dense ground truth
+
+
+def dense_gt_pairs(chair: Any, seat_x: float, n: int, seed: int, max_draws: int = 40) -> np.ndarray:
+    """(m <= n, 6) two-handed contact pairs on one held-out seat (chair frame), drawn by the capture's
+    own procedure (`data/synth/contacts.contacts_on`: random subjects, contact types by their habits,
+    points where the seated shoulder reaches). With about 4 captured pairs per seat, the distance
+    from a sample to the closest captured pair cannot fall below ~5 cm even for samples of the
+    ground truth's own distribution; against n pairs of that distribution it measures how far a
+    sample lies from where the capture puts hands (the paper's real capture has many takes per chair)."""
+    from model_export.data.synth.contacts import contacts_on
+    from model_export.data.synth.subjects import SUBJECTS
+
+    spots = chair.sit_spots_x()
+    spot = float(spots[np.argmin(np.abs(spots - seat_x))])
+    key = [seed, 11, zlib.crc32(chair.chair_id.encode()), int(round(1000 * spot)) % 9973]
+    rng = np.random.default_rng(np.random.SeedSequence(key))
+    pairs = []
+    for _ in range(n * max_draws):
+        got = contacts_on(chair, spot, SUBJECTS[int(rng.integers(len(SUBJECTS)))], rng)
+        if got.mask.all():
+            pairs.append(got.contacts.reshape(-1))
+            if len(pairs) == n:
+                break
+    return np.array(pairs).reshape(-1, 6)
 
 
 def leave_one_out_min_dist(pairs: np.ndarray) -> list[float]:
@@ -440,7 +477,10 @@ def report_md(m: dict[str, Any]) -> str:
         f"APD of 10 samples on 200 unseen chairs: {m['contactnet_apd_cm']:.1f} cm (ground-truth contacts on the "
         f"held-out chairs: {m['gt_contact_apd_cm']:.1f} cm); mean distance from a sample to the closest "
         f"ground-truth contact pair: {m['contactnet_min_dist_cm']:.1f} cm per hand (a ground-truth pair to the "
-        f"closest other pair of its seat: {m.get('gt_contact_min_dist_cm', float('nan')):.1f} cm).", "",
+        f"closest other pair of its seat: {m.get('gt_contact_min_dist_cm', float('nan')):.1f} cm). Against "
+        f"{m.get('dense_gt_pairs_per_seat', 0)} pairs per held-out seat drawn by the capture's contact procedure: "
+        f"{m.get('contactnet_min_dist_dense_cm', float('nan')):.1f} cm (the captured pairs themselves: "
+        f"{m.get('gt_contact_min_dist_dense_cm', float('nan')):.1f} cm).", "",
         "Definitions: see the docstring of `model_export/evaluation/evaluate.py`.", "",
     ]
     if "motion_quality" in m:

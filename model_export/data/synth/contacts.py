@@ -30,7 +30,7 @@ from model_export.data.synth.sequence import (
     draw_contact_type,
     sit_geometry,
 )
-from model_export.data.synth.subjects import SUBJECTS
+from model_export.data.synth.subjects import SUBJECTS, Subject
 
 # The training catalogue's family mix (12 straight, 12 armchairs, 8 sofas, 8 stools).
 FAMILY_WEIGHTS = {"straight": 0.3, "armchair": 0.3, "sofa": 0.2, "stool": 0.2}
@@ -53,8 +53,15 @@ def contact_sample(index: int, seed: int) -> ContactSample:
     family = families[int(rng.choice(len(families), p=list(FAMILY_WEIGHTS.values())))]
     chair = build_chair(f"contacts_{seed}_{index:05d}", _finish(sample_spec(family, rng)))
     subject = SUBJECTS[int(rng.integers(len(SUBJECTS)))]
-    body = subject.body()
     spot_x = float(rng.choice(chair.sit_spots_x()))
+    return contacts_on(chair, spot_x, subject, rng)
+
+
+def contacts_on(chair: Chair, spot_x: float, subject: Subject, rng: np.random.Generator) -> ContactSample:
+    """One sitter's contacts on a given chair and seat place, drawn as a capture sequence draws them
+    (the contact type by the subject's habits, the points by `contact_point`, kept where the seated
+    shoulder reaches). The evaluation draws many per held-out seat as ground truth."""
+    body = subject.body()
     kinds = contacts_for(draw_contact_type(chair, spot_x, subject, rng))
     geo = sit_geometry(body, chair, spot_x, rng)
     off = body.offsets

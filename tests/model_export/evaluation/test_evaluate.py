@@ -10,12 +10,19 @@ import numpy as np
 import pytest
 
 from couch_addon.core import features as F
+from couch_addon.core.procedural_chairs import catalogue
 from couch_addon.core.skeleton import JOINT_INDEX, forward_kinematics, quat_to_matrix, rot_z
 from couch_addon.core.styles import load_style_offsets
 from model_export.data.capture_format import read_index
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
-from model_export.evaluation.evaluate import evaluate, hold_frames, leave_one_out_min_dist, lock_added_lean
+from model_export.evaluation.evaluate import (
+    dense_gt_pairs,
+    evaluate,
+    hold_frames,
+    leave_one_out_min_dist,
+    lock_added_lean,
+)
 from model_export.training.dataset import sequence_features
 from model_export.training.styles import main as styles_main
 
@@ -37,7 +44,8 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
                 "baseline_contact_distance_cm", "baseline_ap5", "apd_approach", "apd_sit", "gt_apd_approach",
                 "gt_apd_sit", "sit_success", "contactnet_apd_cm", "gt_contact_apd_cm", "contactnet_min_dist_cm",
                 "penetration_cm", "gt_penetration_cm", "foot_skate_cms", "gt_foot_skate_cms", "sequences",
-                "control_response", "control_response_hold", "lock_added_lean_deg_max"):
+                "control_response", "control_response_hold", "lock_added_lean_deg_max",
+                "contactnet_min_dist_dense_cm", "gt_contact_min_dist_dense_cm"):
         assert key in saved, key
     assert saved["sequences"] == 3 and saved["baseline_contact_distance_cm"] is None
     # Locked palms rest a palm radius (2.2-2.7 cm for these bodies) above their contacts.
@@ -63,6 +71,26 @@ def test_leave_one_out_min_dist_is_per_hand_rms_to_the_nearest_other_pair() -> N
     d = leave_one_out_min_dist(pairs)
     assert d[0] == pytest.approx(10 / np.sqrt(2)) and d[1] == pytest.approx(10 / np.sqrt(2))
     assert d[2] == pytest.approx(np.linalg.norm(np.ones(6) - pairs[1]) / np.sqrt(2) * 100)
+
+
+def test_dense_ground_truth_pairs_lie_on_the_chosen_seat_and_are_reproducible() -> None:
+    """The dense ground truth: two-handed pairs on the held-out seat's own parts (left hand on the
+    sitter's left, x > 0 in the chair frame, right on the right, at or above the seat top and
+    within the chair's reach), the same for the same seed, different for another."""
+    chair = next(c for c in catalogue("heldout") if c.spec.n_seats >= 2)
+    spots = chair.sit_spots_x()
+    a = dense_gt_pairs(chair, float(spots[0]), 24, seed=0)
+    assert a.shape == (24, 6)
+    assert np.array_equal(a, dense_gt_pairs(chair, float(spots[0]), 24, seed=0))
+    assert not np.array_equal(a, dense_gt_pairs(chair, float(spots[0]), 24, seed=1))
+    left, right = a[:, :3], a[:, 3:]
+    assert (left[:, 0] > right[:, 0]).all()
+    # Each pair is near its own seat place: its midpoint within half a seat width of the spot.
+    mid_x = (left[:, 0] + right[:, 0]) / 2
+    assert np.abs(mid_x - spots[0]).max() < 0.5 * chair.spec.seat_width + 0.15
+    other = dense_gt_pairs(chair, float(spots[-1]), 24, seed=0)
+    assert abs(((other[:, 0] + other[:, 3]) / 2).mean() - spots[-1]) < abs(mid_x.mean() - spots[-1])
+    assert (a[:, [2, 5]] >= chair.seat_top - 0.05).all()
 
 
 def test_hold_frames_are_where_the_unshifted_palm_is_on_its_contact() -> None:
