@@ -28,7 +28,9 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
   distance from each sample to the closest ground-truth contact pair of that seat, beside the
   same figure for each ground-truth pair against the seat's other pairs (leave one out: the floor
-  a sampler of the true distribution would reach with this few pairs per seat);
+  a sampler of the true distribution would reach with this few pairs per seat); and the same
+  distance against a dense ground truth, 64 two-handed pairs per held-out seat drawn by the
+  capture's own contact procedure (`dense_gt_pairs`), beside the captured pairs' distance to it;
 - lock-added lean: per clip, the most trunk lean (pelvis->neck from vertical) the contact lock adds
   to the raw motion on the frames it acts on; the largest and the mean over clips.
 Writes report.md, metrics.json, ap_curve.png into --out.
