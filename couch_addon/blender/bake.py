@@ -64,6 +64,10 @@ Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `i
 within the angle and the pelvis within the distance of the full bake at every frame (each curve
 keeps its own keys). Bezier keys start from the linear reduction and get keys back where
 Blender's own evaluation of the curves (`FCurve.evaluate`) leaves the bound, until no frame does.
+With `effector_tolerance`, keys go back on the chains from the root until the palms and feet stay
+within it of the full bake and a planted foot does not slide (`core.key_reduction.restore_effectors`):
+forward kinematics of the mapped bones, or of the controls (each posed from its rigid parent, as
+`_solve_controls` found them), of the curves as they play (Bezier: `FCurve.evaluate`).
 """
 
 from __future__ import annotations
@@ -82,6 +86,8 @@ from ..core.key_reduction import (
     first_share,
     keep_channel,
     keep_effectors,
+    played_values,
+    restore_effectors,
     rotation_matrices,
 )
 from ..core.skeleton import JOINT_INDEX, JOINT_NAMES, PARENTS, matrix_to_quat, quat_to_matrix
@@ -281,14 +287,15 @@ def _pole_targets(upper: np.ndarray, middle: np.ndarray, lower: np.ndarray, rest
 
 
 def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switches: list[tuple[str, str, float]],
-                    located: set[str] | frozenset[str] = frozenset()
+                    located: set[str] | frozenset[str] = frozenset(),
+                    rigid_out: dict[str, tuple[str | None, np.ndarray | None]] | None = None
                     ) -> dict[str, tuple[np.ndarray, np.ndarray | None]]:
     """Each control's basis rotation (T, 4) and, for the controls nothing keyed moves, location (T, 3)
     that put it on its pose-space target (T, 4, 4). Controls whose parent moves rigidly with one other
     control (most FK chains) are solved for every frame at once from that control's target; the others
     (parents blended by constraints, e.g. Rigify's neck and head) frame by frame, in order of
     dependence, from their parents' evaluated matrices. The armature's action is unassigned meanwhile,
-    so it cannot override the pose being solved."""
+    so it cannot override the pose being solved. `rigid_out` gets the rigid parents (`_rigid_parents`)."""
     pose = arm.pose.bones
     for bone, prop, value in switches:
         old = pose[bone].get(prop)
@@ -306,6 +313,8 @@ def _solve_controls(arm: bpy.types.Object, targets: dict[str, np.ndarray], switc
     view_layer = bpy.context.view_layer
     try:
         rigid = _rigid_parents(arm, deps, order)
+        if rigid_out is not None:
+            rigid_out.update(rigid)
         for c in order:                       # rigid parents: every frame from the targets
             if c not in rigid:
                 continue
@@ -399,11 +408,13 @@ EFFECTOR_MARGIN = 0.9
 def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list[int],
                    pending: list[tuple[str, str, np.ndarray, np.ndarray]], frames: np.ndarray, glob: np.ndarray,
                    root_pos: np.ndarray, root_arm: np.ndarray, pelvis_rot: np.ndarray, c: np.ndarray,
-                   rest_fix: np.ndarray | None, scale: float, tolerance: float, constant: bool) -> int:
+                   rest_fix: np.ndarray | None, scale: float, tolerance: float, constant: bool,
+                   play: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                   slide: tuple[float, float] | None = None) -> int:
     """Put keys back into the pending channels' masks until palms (the wrists' hand points) and feet
     (ankles, toes) stay within `tolerance` metres in the world of the full bake at every frame
     (`core.key_reduction.keep_effectors`, forward kinematics over the mapped bones); returns the keys
-    added. Only for rigs keyed directly (no controls)."""
+    added. Only for rigs keyed directly (no controls); `play` and `slide` as in `keep_effectors`."""
     by_bone = {}
     for path, _, y, keep in pending:
         bone, _, prop = path[len('pose.bones["'):].partition('"].')
@@ -437,6 +448,7 @@ def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list
     root_vals, keep_root = by_bone[names[0]]["location"]
     fit = np.linalg.lstsq(np.c_[root_vals, np.ones(len(root_vals))], np.asarray(root_pos, float), rcond=None)[0]
     effectors: dict[int, np.ndarray] = {}
+    feet = {slot[JOINT_INDEX[j]] for j in FEET if JOINT_INDEX[j] in slot}
     for joint in ("L_Ankle", "R_Ankle", "L_Foot", "R_Foot", "L_Hand", "R_Hand"):
         if JOINT_INDEX[joint] in slot:
             effectors[slot[JOINT_INDEX[joint]]] = np.zeros(3)
@@ -446,7 +458,168 @@ def _effector_keys(arm: bpy.types.Object, names: list[str | None], present: list
             a = present[int(parents[slot[w]])]
             effectors[slot[w]] = k_fix[w].T @ (k_fix[a] @ offsets[slot[w]]) / 3.0
     return keep_effectors(frames, rotations, to_rotation, root_vals, lambda v: np.c_[v, np.ones(len(v))] @ fit,
-                          parents, offsets, effectors, EFFECTOR_MARGIN * tolerance, keep, keep_root, constant)
+                          parents, offsets, effectors, EFFECTOR_MARGIN * tolerance, keep, keep_root, constant,
+                          play, slide, feet)
+
+
+class _Curves:
+    """The bake's F-curves by key mask: writes a channel's keys when its mask changed, and plays a
+    channel as its curves will (linear or stepped in numpy; Bezier by Blender's own evaluation, whose
+    auto-clamped handles depend on the neighbouring keys)."""
+
+    def __init__(self, frames: np.ndarray, interpolation: str) -> None:
+        self.frames, self.interpolation = frames, interpolation
+        self.curves: dict[int, tuple[list[bpy.types.FCurve], np.ndarray]] = {}
+        self.written: dict[int, int] = {}
+
+    def add(self, curves: list[bpy.types.FCurve], values: np.ndarray, keep: np.ndarray) -> None:
+        """Curves already written with `values` (N, C) at mask `keep` (N, C), which only ever gains keys."""
+        self.curves[id(keep)] = (curves, values)
+        self.written[id(keep)] = int(keep.sum())
+
+    def write(self, keep: np.ndarray) -> None:
+        """Rewrite the curves of mask `keep` if it gained keys since they were written."""
+        curves, values = self.curves[id(keep)]
+        if self.written[id(keep)] != int(keep.sum()):
+            self.written[id(keep)] = int(keep.sum())
+            for i, fc in enumerate(curves):
+                _write_keys(fc, self.frames[keep[:, i]], values[keep[:, i], i], self.interpolation)
+
+    def evaluate(self, keep: np.ndarray) -> np.ndarray:
+        """What the curves of mask `keep` play at every frame (N, C), as Blender evaluates them."""
+        self.write(keep)
+        curves, _ = self.curves[id(keep)]
+        return np.array([[fc.evaluate(f) for fc in curves] for f in self.frames])
+
+    def play(self, values: np.ndarray, keep: np.ndarray) -> np.ndarray:
+        """What a channel of full `values` (N, C) keyed at `keep` plays at every frame."""
+        if self.interpolation != "BEZIER":
+            return played_values(self.frames, values, keep, self.interpolation == "CONSTANT")
+        return self.evaluate(keep)
+
+    def within(self, values: np.ndarray, keep: np.ndarray, tolerance: float,
+               error: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> bool:
+        """Bezier: keys back (`add_worst`) until the channel plays within `tolerance` of `values` by
+        `error` at every frame; True when any went back."""
+        added = False
+        while tolerance > 0 and not keep.all() and add_worst(keep, error(self.evaluate(keep), values), tolerance):
+            added = True
+        return added
+
+
+# Planted palms and feet (the full bake's moving under PLANTED_SPEED) may move at most SLIDE_SPEED faster
+# or slower in the reduced bake: within the distance bound alone a seated foot's error wobbled by about a
+# millimetre from frame to frame (each bone's curve reduced on its own), 2.3 cm/s of sliding on Rigify.
+PLANTED_SPEED = 0.02     # m/s
+FEET = ("L_Ankle", "R_Ankle", "L_Foot", "R_Foot")    # the effectors the slide bound is for
+SLIDE_SPEED = 0.02       # m/s
+
+
+def _control_effectors(arm: bpy.types.Object, names: list[str | None], present: list[int],
+                       controls: list[str | None] | tuple[str | None, ...], rest: np.ndarray
+                       ) -> list[tuple[str, np.ndarray, bool]]:
+    """The palms and feet of a rig keyed through controls, as (FK control, point (4,) in the control's
+    rest frame): the mapped bones of the ankles and toes, and a palm a third of the forearm past each
+    wrist, each moving with its joint's control as at rest (the relation the control targets keep)."""
+    slot = {j: k for k, j in enumerate(present)}
+    out = []
+    for joint in (*FEET, "L_Wrist", "R_Wrist"):
+        j = JOINT_INDEX[joint]
+        ctrl = controls[j] if j < len(controls) else None
+        if j not in slot or not ctrl or ctrl not in arm.pose.bones:
+            continue
+        point = rest[slot[j]][:, 3].copy()
+        if joint.endswith("Wrist"):
+            a = _present_ancestor(names, j)
+            if a < 0:
+                continue
+            point[:3] += (rest[slot[j]][:3, 3] - rest[slot[a]][:3, 3]) / 3.0
+        out.append((ctrl, np.linalg.inv(np.array(arm.data.bones[ctrl].matrix_local)) @ point, joint in FEET))
+    return out
+
+
+def _control_effector_keys(arm: bpy.types.Object, pending: list[tuple[str, str, np.ndarray, np.ndarray]],
+                           rigid: dict[str, tuple[str | None, np.ndarray | None]],
+                           effectors: list[tuple[str, np.ndarray, bool]], store: _Curves, tolerance: float,
+                           slide: tuple[float, float] | None) -> int:
+    """Put keys back into the controls' masks until the palms and feet (`_control_effectors`) of the
+    curves as keyed, by forward kinematics of the controls, stay within `tolerance` metres in the world
+    of the full bake's (`core.key_reduction.restore_effectors`); returns the keys added.
+
+    A control whose parent moves rigidly with another control u (`_rigid_parents`: parent pose =
+    pose(u) X, or a fixed X) poses as P = parent K B, K = parent rest^-1 rest, B its basis (checked
+    against `Bone.convert_local_to_pose`); an effector whose chain of controls meets any other (posed
+    through constraints blending several) is left out."""
+    by_bone: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    for path, _, y, keep in pending:
+        bone, _, prop = path[len('pose.bones["'):].partition('"].')
+        by_bone.setdefault(bone, {})[prop] = (y, keep)
+    bones = arm.data.bones
+    relation: dict[str, np.ndarray] = {}
+    rng = np.random.default_rng(1)
+
+    def standard(c: str) -> bool:
+        """Whether Blender poses control c as parent K basis (the usual inheritance)."""
+        if c in relation:
+            return True
+        bone, x = bones[c], rigid[c][1]
+        rest = np.array(bone.matrix_local)
+        k = rest if bone.parent is None else np.linalg.inv(np.array(bone.parent.matrix_local)) @ rest
+        q = rng.normal(size=4)
+        basis = (Matrix.Translation(Vector(rng.normal(0.0, 0.1, 3)))
+                 @ Quaternion(q / np.linalg.norm(q)).to_matrix().to_4x4())
+        parent = np.eye(4) if x is None else x
+        kwargs = {} if bone.parent is None else {"parent_matrix": Matrix(parent.tolist()),
+                                                 "parent_matrix_local": bone.parent.matrix_local}
+        blender = np.array(bone.convert_local_to_pose(basis, bone.matrix_local, **kwargs))
+        if not np.allclose(blender, parent @ k @ np.array(basis), atol=1e-5):
+            return False
+        relation[c] = k
+        return True
+
+    chains: list[list[str]] = []
+    points, feet = [], []
+    for ctrl, point, foot in effectors:
+        chain, c = [], ctrl
+        while c is not None:
+            if c not in rigid or c not in by_bone or not standard(c):
+                chain = []
+                break
+            chain.append(c)
+            c = rigid[c][0]
+        if chain:
+            chains.append(chain)
+            points.append(point)
+            feet.append(foot)
+    if not chains:
+        return 0
+    world = np.array(arm.matrix_world)
+    n = len(store.frames)
+
+    def pose(played: bool) -> np.ndarray:
+        mats: dict[str, np.ndarray] = {}
+
+        def posed(c: str) -> np.ndarray:
+            if c in mats:
+                return mats[c]
+            channels = by_bone[c]
+            prop = next(p for p in channels if p.startswith("rotation_"))
+            y, keep = channels[prop]
+            basis = np.tile(np.eye(4), (n, 1, 1))
+            basis[:, :3, :3] = rotation_matrices(prop, store.play(y, keep) if played else y,
+                                                 arm.pose.bones[c].rotation_mode)
+            if "location" in channels:
+                y, keep = channels["location"]
+                basis[:, :3, 3] = store.play(y, keep) if played else y
+            u, x = rigid[c]
+            parent = np.eye(4) if x is None else (x if u is None else posed(u) @ x)
+            mats[c] = parent @ relation[c] @ basis
+            return mats[c]
+
+        return np.stack([(world @ posed(chain[0]) @ p)[:, :3] for chain, p in zip(chains, points, strict=True)], 1)
+
+    masks = [[keep for c in chain for keep in (by_bone[c][p][1] for p in by_bone[c])] for chain in chains]
+    return restore_effectors(pose(False), lambda: pose(True), masks, tolerance, slide, np.array(feet))
 
 
 def _curve_keys(fc: bpy.types.FCurve) -> tuple[np.ndarray, np.ndarray]:
@@ -515,8 +688,8 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     and `poles` (per joint, `find_rig(arm).ik_controls` / `poles`): IK controls keyed onto the same pose,
     so switching to IK shows the baked motion ("IK snap", see the module docstring).
     `effector_tolerance` (metres, 0: off): with reduction, keys go back until palms and feet stay that
-    close to the full bake's in the world (`_effector_keys`; linear or constant keys on rigs keyed
-    directly); ``couch_effector_keys`` holds how many it added."""
+    close to the full bake's in the world and planted feet planted (`_effector_keys`,
+    `_control_effector_keys`); ``couch_effector_keys`` holds how many it added."""
     if interpolation not in INTERPOLATIONS:
         raise ValueError(f"interpolation {interpolation!r} is not one of {', '.join(INTERPOLATIONS)}")
     local = quat_to_matrix(local_rot) if local_rot.shape[-1] == 4 else np.asarray(local_rot, float)
@@ -557,6 +730,8 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
     quats = _continuous(quats)
     channels: list[tuple[str, np.ndarray, np.ndarray | None]] = [
         (names[j], quats[:, k], root_loc if j == 0 else None) for k, j in enumerate(present)]
+    rigid: dict[str, tuple[str | None, np.ndarray | None]] = {}
+    effector_points: list[tuple[str, np.ndarray, bool]] = []
     if any(controls):
         rest = np.array([np.array(arm.data.bones[names[j]].matrix_local) for j in present])
         pose_rot = np.einsum("ji,tnjk,nkl->tnil", w_rot, glob[:, present], d)   # W^T G_j C B_j
@@ -574,6 +749,7 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                 if c and c in arm.pose.bones:
                     targets[c] = m[:, k] @ np.linalg.inv(rest[k]) @ np.array(arm.data.bones[c].matrix_local)
         located = {ik for ik in ik_controls if ik in targets}
+        effector_points = _control_effectors(arm, names, present, controls, rest)
         for k, j in enumerate(present):
             pole = poles[j] if j < len(poles) else None
             if pole and pole in arm.pose.bones and 0 < j < len(JOINT_NAMES) - 2 and int(PARENTS[j]) in slot_of:
@@ -583,7 +759,7 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
                                                   rest[slot_of[int(PARENTS[j])]], rest[k], rest[slot_of[child]],
                                                   np.array(arm.data.bones[pole].matrix_local))
                     located.add(pole)
-        solved = _solve_controls(arm, targets, list(switches), located)
+        solved = _solve_controls(arm, targets, list(switches), located, rigid)
         channels = [(c, _continuous(q), loc) for c, (q, loc) in solved.items()]
 
     action = bpy.data.actions.new(name)
@@ -618,16 +794,34 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
         key(f'pose.bones["{n}"].{path}', values, n)
         if loc is not None:
             key(f'pose.bones["{n}"].location', loc, n)
-    if effector_tolerance > 0 and not any(controls) and interpolation != "BEZIER" and t >= 3:
-        action["couch_effector_keys"] = _effector_keys(arm, names, present, pending, frames, glob, root_pos,
-                                                       root_arm, pelvis_rot, c, rest_fix, w_scale,
-                                                       effector_tolerance, interpolation == "CONSTANT")
+    store = _Curves(frames, interpolation)
     for path, group, y, keep in pending:
         prop = path.rpartition(".")[2]
         curves = [bag.fcurves.new(path, index=i, group_name=group) for i in range(y.shape[1])]
-        counts[0] += _reduce_channel(curves, frames, y, interpolation,
-                                     channel_bound(prop, angle_tolerance, distance_tolerance),
-                                     channel_error(prop, w_scale), first_share(prop), keep)
+        _reduce_channel(curves, frames, y, interpolation, channel_bound(prop, angle_tolerance, distance_tolerance),
+                        channel_error(prop, w_scale), first_share(prop), keep)
+        store.add(curves, y, keep)
+    if effector_tolerance > 0 and t >= 3 and not all(keep.all() for *_, keep in pending):
+        fps = bpy.context.scene.render.fps / (bpy.context.scene.render.fps_base or 1.0)
+        slide = (PLANTED_SPEED / fps, SLIDE_SPEED / fps)
+
+        def put_back() -> int:
+            if any(controls):
+                return _control_effector_keys(arm, pending, rigid, effector_points, store,
+                                              EFFECTOR_MARGIN * effector_tolerance, slide)
+            return _effector_keys(arm, names, present, pending, frames, glob, root_pos, root_arm, pelvis_rot, c,
+                                  rest_fix, w_scale, effector_tolerance, interpolation == "CONSTANT", store.play, slide)
+
+        added = put_back()
+        # Bezier handles follow their neighbours: keys put back can take a channel past its own bound.
+        while interpolation == "BEZIER" and added and any([
+                store.within(y, keep, channel_bound(path.rpartition(".")[2], angle_tolerance, distance_tolerance),
+                             channel_error(path.rpartition(".")[2], w_scale)) for path, _, y, keep in pending]):
+            added += put_back()
+        action["couch_effector_keys"] = added
+    for _, _, y, keep in pending:
+        store.write(keep)
+        counts[0] += int(keep.sum())
         counts[1] += t * y.shape[1]
     for bone, prop, value in switches if any(controls) else ():
         fc = bag.fcurves.new(f'pose.bones["{bone}"]["{prop}"]', index=0, group_name=bone)

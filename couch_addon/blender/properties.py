@@ -214,8 +214,7 @@ class CouchSettings(bpy.types.PropertyGroup):
         name="Palms & feet tolerance", default=0.005, min=0.0, max=0.1, unit="LENGTH", subtype="DISTANCE",
         precision=4,
         description="With Reduce keys: also keep the palms and feet this close to the full bake in the world at "
-                    "every frame (bone errors add up along a limb); 0: off. Linear or constant keys, rigs keyed "
-                    "directly (not Rigify / Auto-Rig Pro controls)")
+                    "every frame (bone errors add up along a limb), and planted feet from sliding; 0: off")
     heatmap_samples: IntProperty(
         name="Heatmap samples", default=256, min=1, max=4096,
         description="ContactNet samples the contact heatmap is made of")

@@ -25,7 +25,7 @@ numpy only (no bpy).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 
 import numpy as np
 
@@ -228,13 +228,92 @@ def _fk(rel: np.ndarray, root: np.ndarray, parents: np.ndarray, offsets: np.ndar
     return pos + np.einsum("njab,jb->nja", glob, tips)
 
 
+def _spaced(frames: list[int], gap: int) -> list[int]:
+    """The frames of `frames` (best first) kept in order, skipping any within `gap` of one kept."""
+    out: list[int] = []
+    for f in frames:
+        if all(abs(f - g) > gap for g in out):
+            out.append(f)
+    return out
+
+
+def restore_effectors(full: np.ndarray, played: Callable[[], np.ndarray], chains: list[list[np.ndarray]],
+                      tolerance: float, slide: tuple[float, float] | None = None,
+                      sliding: np.ndarray | None = None) -> int:
+    """Put keys back into the key masks of `chains` (changed in place) until the end effectors of the
+    curves as keyed stay within `tolerance` (metres) of the full curves' positions `full` (N, E, 3) at
+    every sample and, with `slide` = (still, most), a planted effector stays planted; returns the keys
+    added.
+
+    `played()` gives the effectors' positions (N, E, 3) of the curves as their masks key them now (it is
+    called again after every change: linear interpolation, or Blender's own evaluation of Bezier curves);
+    chains[e] lists the masks (N, C) of the curves effector e moves with (the chain from the root).
+    Where a run of samples leaves the bound, keys go back at its worst sample on the chains of the
+    effectors past it there. Planted: an effector the full curves move less than `still` between two
+    samples; its played step may then differ from the full one by at most `most` (a bound on the
+    drift's speed: within the distance bound the error can still wobble from frame to frame, and a
+    seated foot that wobbles 1 mm a frame slides 3 cm/s). Where it differs by more, a key goes back at
+    the step's end whose chain lacks fewest keys, at most one in any 3 samples per pass. `sliding` (E,)
+    picks the effectors the slide bound is for (default: all)."""
+    full = np.asarray(full, float)
+    planted = None
+    if slide is not None:
+        planted = np.linalg.norm(np.diff(full, axis=0), axis=-1) < slide[0]        # (N - 1, E)
+        if sliding is not None:
+            planted &= np.asarray(sliding, bool)[None]
+    added = 0
+
+    def put(t: int, effectors: np.ndarray) -> None:
+        nonlocal added
+        seen: set[int] = set()
+        for e in effectors:
+            for mask in chains[int(e)]:
+                if id(mask) not in seen:
+                    seen.add(id(mask))
+                    added += int((~mask[t]).sum())
+                    mask[t] = True
+
+    while True:
+        drift = played() - full                                        # (N, E, 3)
+        err = np.linalg.norm(drift, axis=-1)                           # (N, E)
+        worst = err.max(-1)
+        bad = worst > tolerance
+        fixes: list[tuple[int, np.ndarray]] = []
+        if bad.any():
+            edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+            for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+                t = a + int(np.argmax(worst[a:b]))
+                fixes.append((t, np.flatnonzero(err[t] > tolerance)))
+        if planted is not None:
+            step = np.linalg.norm(np.diff(drift, axis=0), axis=-1)    # (N - 1, E)
+            over = planted & (step > slide[1])
+            for e in np.flatnonzero(over.any(0)):
+                steps = np.flatnonzero(over[:, e])
+                steps = steps[np.argsort(-step[steps, e])]
+                missing = np.array([sum(int((~m[f]).sum()) for m in chains[e]) for f in range(len(full))])
+                # The end whose chain lacks fewest keys: a key on some of a chain's curves alone (a noisy
+                # value the others do not compensate) is what makes the end jump.
+                ends = [int(t) + int((missing[t + 1], -err[t + 1, e]) < (missing[t], -err[t, e])) for t in steps]
+                fixes += [(t, np.array([e])) for t in _spaced(ends, 2)]
+        if not fixes:
+            return added
+        before = added
+        for t, effectors in fixes:
+            put(t, effectors)
+        if added == before:    # every key there already: nothing left to put back
+            return added
+
+
 def keep_effectors(x: np.ndarray, rotations: dict[int, np.ndarray], to_rotation: dict[int, Callable[[np.ndarray],
                    np.ndarray]], root: np.ndarray, to_root: Callable[[np.ndarray], np.ndarray], parents: np.ndarray,
                    offsets: np.ndarray, effectors: dict[int, np.ndarray], tolerance: float,
-                   keep: dict[int, np.ndarray], keep_root: np.ndarray, constant: bool = False) -> int:
+                   keep: dict[int, np.ndarray], keep_root: np.ndarray, constant: bool = False,
+                   play: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                   slide: tuple[float, float] | None = None, sliding: Collection[int] | None = None) -> int:
     """Put keys back into the per-channel masks `keep` (joint -> (N, C)) and `keep_root` (N, 3) until
     the end effectors of the curves as keyed stay within `tolerance` (metres) of the full curves'
-    at every sample; returns the keys added.
+    at every sample (and, with `slide`, planted ones among the joints `sliding` (default: all) stay
+    planted: `restore_effectors`); returns the keys added.
 
     A channel's bound is per bone, so small rotation errors add up along a limb (0.05 deg on each of
     six bones from the pelvis is about 2 mm at the hand, and more on a rig scaled up): this bounds what
@@ -243,43 +322,32 @@ def keep_effectors(x: np.ndarray, rotations: dict[int, np.ndarray], to_rotation:
     rotation relative to its parent by to_rotation[j] (values -> (N, 3, 3); joint 0: its world
     rotation), the root location channel `root` (N, 3) to world positions by `to_root`; joint j sits at
     its parent plus the parent's rotation times offsets[j]; effector j is the point effectors[j] (3,)
-    in joint j's frame. Where a run of samples leaves the bound, keys go back at its worst sample on
-    every channel of the chain from the root to the worst effector there, until none does."""
+    in joint j's frame. `play(values, mask)` is what a channel's curves keyed at `mask` play at the
+    samples (default: linear, or stepped with `constant`; Blender's evaluation for Bezier keys). Where
+    a run of samples leaves the bound, keys go back at its worst sample on every channel of the chain
+    from the root to the worst effector there, until none does."""
     x = np.asarray(x, float)
     n, j_count = len(x), len(parents)
+    if play is None:
+        play = lambda values, mask: played_values(x, values, mask, constant)   # noqa: E731
     eff = sorted(effectors)
     tips = np.zeros((j_count, 3))
     for j in eff:
         tips[j] = effectors[j]
-    chains = {}
+    chains = []
     for j in eff:
         chain, k = [], j
         while k >= 0:
             chain.append(k)
             k = int(parents[k]) if k > 0 else -1
-        chains[j] = [c for c in chain if c in rotations]
+        chains.append([keep[c] for c in chain if c in rotations] + [keep_root])
 
     def pose(played: bool) -> np.ndarray:
         rel = np.tile(np.eye(3), (n, j_count, 1, 1))
         for j, values in rotations.items():
-            rel[:, j] = to_rotation[j](played_values(x, values, keep[j], constant) if played else values)
-        r = to_root(played_values(x, root, keep_root, constant) if played else root)
+            rel[:, j] = to_rotation[j](play(values, keep[j]) if played else values)
+        r = to_root(play(root, keep_root) if played else root)
         return _fk(rel, r, parents, offsets, tips)[:, eff]
 
-    full = pose(False)
-    added = 0
-    while True:
-        err = np.linalg.norm(pose(True) - full, axis=-1)          # (N, E)
-        worst = err.max(-1)
-        bad = worst > tolerance
-        if not bad.any():
-            return added
-        edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
-            t = a + int(np.argmax(worst[a:b]))
-            for e in np.flatnonzero(err[t] > tolerance):
-                for j in chains[eff[int(e)]]:
-                    added += int((~keep[j][t]).sum())
-                    keep[j][t] = True
-            added += int((~keep_root[t]).sum())
-            keep_root[t] = True
+    return restore_effectors(pose(False), lambda: pose(True), chains, tolerance, slide,
+                             None if sliding is None else np.array([j in sliding for j in eff]))

@@ -157,9 +157,11 @@ def test_full_bake_on_rigify(rigify: Any, kind: str) -> None:
     print(kind, f"bake {seconds:.1f} s, {kept} of {total} keys", {k: round(v, 4) for k, v in m.items()})
     assert m["palm_L"] < 0.03 and m["palm_R"] < 0.03, m
     assert m["on_seat"] == 1.0 and m["pelvis_height"] < 0.08, m
-    # Planted feet: the 2 cm/s on the full bake; the reduced one (each bone within 0.1 deg,
-    # errors adding up along the leg) measured 2.3 cm/s with the shipped weights: bounded at 3.
-    assert m["feet_speed"] < (0.03 if s.key_reduce else 0.02), m
+    # Planted feet: the 2 cm/s, with reduction too (each bone within 0.1 deg alone let the
+    # errors along the leg wobble: 2.3 cm/s; the palms & feet bound keeps a planted foot planted).
+    assert m["feet_speed"] < 0.02, m
+    if kind == "generated":
+        assert arm.animation_data.action["couch_effector_keys"] > 0
 
 
 def _ends(arm: bpy.types.Object, names: list[str], frames: range) -> np.ndarray:
