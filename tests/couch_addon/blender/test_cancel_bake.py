@@ -95,3 +95,23 @@ def test_the_modal_bake_cancels_on_esc_and_otherwise_bakes() -> None:
     assert result == {"FINISHED"} and reports[0][1].startswith("Baked 120 frames"), reports
     assert ticks >= 1 and context.timers_removed == 1
     assert s.armature is not None and [a.name for a in bpy.data.actions] == [s.armature.animation_data.action.name]
+
+
+def test_a_script_cancels_bake_variants_and_nothing_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bake variants takes the same `cancel_check`: the batched rollout stops at the fraction asked
+    for, no take, body, image or sheet file is made, and without the check it bakes."""
+    s = bpy.context.scene.couch
+    ready_scene(s, seconds=6.0)
+    s.variant_count = 2
+    before = _snapshot()
+    seen: list[float] = []
+    monkeypatch.setattr(ops, "cancel_check", lambda f: seen.append(f) or f >= 0.5)
+    result, reports = _call(ops.COUCH_OT_bake_variants, count=0)
+    assert result == {"CANCELLED"} and reports == [
+        ({"WARNING"}, "Bake variants cancelled; nothing was changed")], reports
+    assert seen[-1] == pytest.approx(0.5) and len(seen) == 3     # once per second of motion, stopped at 3 of 6 s
+    assert _snapshot() == before and ops.VARIANT_SHEET not in bpy.data.images
+    assert bpy.ops.couch.bake_variants() == {"CANCELLED"} and _snapshot() == before     # and through bpy.ops
+    monkeypatch.setattr(ops, "cancel_check", None)
+    assert bpy.ops.couch.bake_variants() == {"FINISHED"}
+    assert len([a for a in bpy.data.actions if a.name.startswith("COUCH_")]) == 2
