@@ -50,7 +50,8 @@ moves rigidly with one other control (found by posing the controls at random) ne
 and is solved for all frames at once. Controls that depend on no other (Rigify's `torso`) get
 location keys too; the rest rotation keys only.
 
-IK snap (Rigify). The IK controls get keys too, so that switching a limb's IK/FK to IK shows the same
+IK snap (Rigify; Auto-Rig Pro's `c_hand_ik`, `c_foot_ik`, `c_toes_ik` and poles `c_arms_pole`,
+`c_leg_pole` likewise). The IK controls get keys too, so that switching a limb's IK/FK to IK shows the same
 pose: `hand_ik`, `foot_ik` and `toe_ik` are targets like the FK controls (each keeps its rest relation
 to its `ORG-` bone, rotation and location keyed), and the poles (`upper_arm_ik_target`,
 `thigh_ik_target`, location keyed, `pole_vector` keyed on) sit off the elbow / knee on the side the

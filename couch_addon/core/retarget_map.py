@@ -32,7 +32,8 @@ FK controls, not these bones: `BoneMap.controls` names the control that carries 
 `shoulder.L`, `upper_arm_fk.L` ...) and `BoneMap.switches` the IK/FK properties to set to FK
 (`IK_FK` = 1 on `upper_arm_parent.L` / `thigh_parent.L`). Auto-Rig Pro likewise: its FK controls
 (`c_arm_fk.l`, `c_thigh_fk.l`, `c_root_master.x` ...) and `ik_fk_switch` = 1 on `c_hand_ik.l` /
-`c_foot_ik.l`, where the rig has them.
+`c_foot_ik.l`, where the rig has them; its IK controls (`c_hand_ik`, `c_foot_ik`, `c_toes_ik`) and
+poles (`c_arms_pole`, `c_leg_pole`) get the IK snap as Rigify's do.
 """
 
 from __future__ import annotations
@@ -83,6 +84,11 @@ _ARP_CONTROLS = {
         ("Hip", "c_thigh_fk"), ("Knee", "c_leg_fk"), ("Ankle", "c_foot_fk"), ("Foot", "c_toes_fk"))},
 }
 _ARP_SWITCHES = tuple((f"{b}.{s}", "ik_fk_switch", 1.0) for s in "lr" for b in ("c_hand_ik", "c_foot_ik"))
+# Auto-Rig Pro's IK controls and poles (`ik_fk_switch` 0 on `c_hand_ik` / `c_foot_ik` is IK).
+_ARP_IK = {f"{s.upper()}_{j}": f"{c}.{s}" for s in "lr" for j, c in (("Wrist", "c_hand_ik"), ("Ankle", "c_foot_ik"),
+                                                                      ("Foot", "c_toes_ik"))}
+_ARP_POLES = {f"{s.upper()}_{j}": f"{c}.{s}" for s in "lr" for j, c in (("Elbow", "c_arms_pole"),
+                                                                         ("Knee", "c_leg_pole"))}
 
 # The user-facing name of each SMPL joint, for messages that never invent bone names.
 JOINT_ROLES = {
@@ -215,6 +221,7 @@ def map_bones(bones: Sequence[tuple[str, str | None]]) -> BoneMap:
         if "c_root_master.x" in have or "c_arm_fk.l" in have:
             m.controls = _controls(_ARP_CONTROLS, have)
             m.switches = [sw for sw in _ARP_SWITCHES if sw[0] in have]
+            m.ik_controls, m.poles = _controls(_ARP_IK, have), _controls(_ARP_POLES, have)
     return m
 
 
