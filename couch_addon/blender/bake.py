@@ -54,10 +54,15 @@ IK snap (Rigify; Auto-Rig Pro's `c_hand_ik`, `c_foot_ik`, `c_toes_ik` and poles 
 `c_leg_pole` likewise). The IK controls get keys too, so that switching a limb's IK/FK to IK shows the same
 pose: `hand_ik`, `foot_ik` and `toe_ik` are targets like the FK controls (each keeps its rest relation
 to its `ORG-` bone, rotation and location keyed), and the poles (`upper_arm_ik_target`,
-`thigh_ik_target`, location keyed, `pole_vector` keyed on) sit off the elbow / knee on the side the
-FK limb bends to, as far as at rest. Wrists, ankles, toes and palms then match FK within a
-millimetre; elbows and knees within about 2.5 cm: the IK chain bends in the FK plane exactly, but
-Blender's IK solver shortens Rigify's stretchy IK bones (`ik_stretch` 0.1) by about 1.3 % there.
+`thigh_ik_target`, location keyed, `pole_vector` keyed on) go where the IK constraint aiming at them
+makes its chain bend as FK does: Blender turns the chain until its root bone's X axis turned by the
+constraint's `pole_angle` points at the pole across the root-to-tip line, and keeps the chain's rest
+bend relative to that axis, so the pole sits on the FK elbow's / knee's side turned by that rest
+angle (0 where the rig's pole lies in the limb's plane at rest), as far off the line as at rest
+(`_pole_targets`). Wrists, ankles, toes and palms then match FK within a millimetre; elbows and
+knees within about 2.5 cm on Rigify (the IK chain bends in the FK plane, but Blender's IK solver
+shortens Rigify's stretchy IK bones, `ik_stretch` 0.1, by about 1.3 % there) and 0.1 mm on the
+Auto-Rig Pro stand-in (no stretch), whatever the pole angle.
 
 Editable curves. Keys are LINEAR, one per frame, unless the animator chooses: `interpolation`
 (LINEAR, BEZIER with auto-clamped handles, or CONSTANT) and, with `angle_tolerance` /
@@ -260,29 +265,84 @@ def _rigid_parents(arm: bpy.types.Object, deps: dict[str, frozenset[str]], order
     return out
 
 
-def _pole_targets(upper: np.ndarray, middle: np.ndarray, lower: np.ndarray, rest_upper: np.ndarray,
-                  rest_middle: np.ndarray, rest_lower: np.ndarray, rest_pole: np.ndarray) -> np.ndarray:
-    """Pose-space matrices (T, 4, 4) for an IK pole: off the middle joint's head, on the side the limb
-    bends to, as far as at rest (where Rigify puts it in the limb's plane), so an IK chain aimed at it
-    bends in the FK pose's plane. A limb almost straight has no plane: the rest pole offset turned
-    with the upper bone then."""
-    def plane_offset(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-        axis = c - a
-        axis = axis / np.maximum(np.linalg.norm(axis, axis=-1, keepdims=True), 1e-9)
-        off = (b - a) - np.sum((b - a) * axis, -1, keepdims=True) * axis
-        return off
+def _pole_chain(arm: bpy.types.Object, pole: str) -> tuple[str, str, float] | None:
+    """The IK chain that aims at pole bone `pole`: (its root bone, the constraint's bone, pole_angle),
+    from the first IK constraint of `arm` whose pole target is `pole`; None where none is."""
+    for pb in arm.pose.bones:
+        for con in pb.constraints:
+            if con.type == "IK" and con.pole_target == arm and con.pole_subtarget == pole:
+                root = pb
+                for _ in range(con.chain_count - 1 if con.chain_count > 0 else len(pb.parent_recursive)):
+                    if root.parent is None:
+                        break
+                    root = root.parent
+                return root.name, pb.name, float(con.pole_angle)
+    return None
 
-    rest_dir = rest_pole[:3, 3] - rest_middle[:3, 3]
-    distance = float(np.linalg.norm(rest_dir))
-    bend = plane_offset(upper[:, :3, 3], middle[:, :3, 3], lower[:, :3, 3])
+
+def _pole_targets(arm: bpy.types.Object, pole: str, upper: np.ndarray, middle: np.ndarray, lower: np.ndarray,
+                  rest_upper: np.ndarray, rest_middle: np.ndarray, rest_lower: np.ndarray) -> np.ndarray:
+    """Pose-space matrices (T, 4, 4) for IK pole `pole` that make its IK chain bend as the FK pose
+    (`upper`, `middle`, `lower`: the mapped bones' pose-space matrices (T, 4, 4), with their rests).
+
+    Blender's IK turns the chain about its root-to-tip line until the root bone's X axis turned by
+    `pole_angle` about its Y axis (X cos a + Z sin a, "up") points, across that line, at the pole,
+    and bends the chain as at rest relative to that root: the middle joint stays at the rest angle
+    phi from up about the line. So the pole goes at the FK middle joint's side of the FK line turned
+    by phi, off the line by the rest pole's distance from it, and the IK chain bends where FK does
+    (FK's own upper-bone twist, which IK sets from the pole, aside). A limb bent by FK too little to
+    say its side: up where the FK pose carries the root bone. Without an IK constraint aiming at the
+    pole: off the middle joint on the side the limb bends to (the rest offset turned with `upper`
+    for an almost straight limb)."""
+    rest_pole = np.array(arm.data.bones[pole].matrix_local)
     turn = upper[:, :3, :3] @ rest_upper[:3, :3].T
-    fallback = turn @ rest_dir
-    size = np.linalg.norm(bend, axis=-1, keepdims=True)
-    rest_size = np.linalg.norm(plane_offset(rest_upper[:3, 3], rest_middle[:3, 3], rest_lower[:3, 3]))
-    straight = size < 0.05 * max(float(rest_size), 1e-3)
-    direction = np.where(straight, fallback / max(distance, 1e-9), bend / np.maximum(size, 1e-9))
     out = np.tile(np.eye(4), (len(upper), 1, 1))
     out[:, :3, :3] = turn @ rest_pole[:3, :3]
+    chain = _pole_chain(arm, pole)
+
+    def unit(v: np.ndarray) -> np.ndarray:
+        return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+    def across(v: np.ndarray, axis: np.ndarray) -> np.ndarray:
+        axis = unit(axis)
+        return v - np.sum(v * axis, -1, keepdims=True) * axis
+
+    if chain is not None:
+        root_name, tip_name, angle = chain
+        bones = arm.data.bones
+        rest_root, rest_tip = np.array(bones[root_name].matrix_local), np.array(bones[tip_name].matrix_local)
+        tip_end = np.array([0.0, bones[tip_name].length, 0.0, 1.0])
+
+        def up_of(root: np.ndarray) -> np.ndarray:
+            return root[..., :3, 0] * np.cos(angle) + root[..., :3, 2] * np.sin(angle)
+
+        rest_head, rest_end = rest_root[:3, 3], (rest_tip @ tip_end)[:3]
+        rest_axis = unit(rest_end - rest_head)
+        knee = unit(across(rest_middle[:3, 3] - rest_head, rest_axis))
+        up = unit(across(up_of(rest_root), rest_axis))
+        phi = float(np.arctan2(np.cross(knee, up) @ rest_axis, knee @ up))     # middle joint -> up, at rest
+        distance = float(np.linalg.norm(across(rest_pole[:3, 3] - rest_head, rest_axis)))
+        distance = distance if distance > 1e-6 else float(np.linalg.norm(rest_end - rest_head))
+        root_m = upper @ np.linalg.inv(rest_upper) @ rest_root          # the chain as FK poses it
+        head, end = root_m[:, :3, 3], (middle @ np.linalg.inv(rest_middle) @ rest_tip @ tip_end)[:, :3]
+        axis = unit(end - head)
+        bend = across(middle[:, :3, 3] - head, axis)
+        rest_bend = float(np.linalg.norm(across(rest_middle[:3, 3] - rest_head, rest_axis)))
+        k = unit(bend)
+        side = k * np.cos(phi) + np.cross(axis, k) * np.sin(phi)
+        straight = np.linalg.norm(bend, axis=-1, keepdims=True) < 0.05 * max(rest_bend, 1e-3)
+        side = np.where(straight, unit(across(up_of(root_m), axis)), side)
+        foot = head + np.sum((middle[:, :3, 3] - head) * axis, -1, keepdims=True) * axis   # nearest the joint
+        out[:, :3, 3] = foot + distance * side
+        return out
+    rest_dir = rest_pole[:3, 3] - rest_middle[:3, 3]
+    distance = float(np.linalg.norm(rest_dir))
+    bend = across(middle[:, :3, 3] - upper[:, :3, 3], lower[:, :3, 3] - upper[:, :3, 3])
+    fallback = turn @ rest_dir
+    size = np.linalg.norm(bend, axis=-1, keepdims=True)
+    rest_size = np.linalg.norm(across(rest_middle[:3, 3] - rest_upper[:3, 3], rest_lower[:3, 3] - rest_upper[:3, 3]))
+    straight = size < 0.05 * max(float(rest_size), 1e-3)
+    direction = np.where(straight, fallback / max(distance, 1e-9), bend / np.maximum(size, 1e-9))
     out[:, :3, 3] = middle[:, :3, 3] + distance * direction
     return out
 
@@ -756,9 +816,9 @@ def bake_action(arm: bpy.types.Object, local_rot: np.ndarray, root_pos: np.ndarr
             if pole and pole in arm.pose.bones and 0 < j < len(JOINT_NAMES) - 2 and int(PARENTS[j]) in slot_of:
                 child = next((i for i in range(len(PARENTS)) if PARENTS[i] == j and i in slot_of), None)
                 if child is not None:
-                    targets[pole] = _pole_targets(m[:, slot_of[int(PARENTS[j])]], m[:, k], m[:, slot_of[child]],
-                                                  rest[slot_of[int(PARENTS[j])]], rest[k], rest[slot_of[child]],
-                                                  np.array(arm.data.bones[pole].matrix_local))
+                    targets[pole] = _pole_targets(arm, pole, m[:, slot_of[int(PARENTS[j])]], m[:, k],
+                                                  m[:, slot_of[child]], rest[slot_of[int(PARENTS[j])]], rest[k],
+                                                  rest[slot_of[child]])
                     located.add(pole)
         solved = _solve_controls(arm, targets, list(switches), located, rigid)
         channels = [(c, _continuous(q), loc) for c, (q, loc) in solved.items()]

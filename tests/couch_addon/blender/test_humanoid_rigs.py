@@ -136,25 +136,27 @@ def test_evaluated_bones_are_fk_on_the_rigs_own_body(kind: str) -> None:
 
 def _pole_angle(base: Any, ik: Any, pole: Any) -> float:
     """The IK constraint's pole angle that keeps the chain base -> ik (edit bones) as at rest with its
-    pole at `pole`: the angle from the base bone's X axis to the pole's direction across the chain."""
+    pole at `pole`. Blender turns the chain until the base bone's X cos a + Z sin a points, across the
+    base-to-tip line, at the pole: a is that axis's angle (about Y, X towards Z) from X, where the
+    plane of the line and the pole crosses the plane normal to the base bone."""
     from mathutils import Vector
 
     axis = ik.tail - base.head
-    normal = axis.cross(Vector(pole) - base.head)
-    across = normal.cross(base.tail - base.head)
-    angle = base.x_axis.angle(across)
-    return -angle if base.x_axis.cross(across).dot(base.tail - base.head) < 0 else angle
+    across = axis.cross(Vector(pole) - base.head).cross(base.tail - base.head)   # on the pole's side
+    return math.atan2(across.dot(base.z_axis), across.dot(base.x_axis))
 
 
-def auto_rig_pro_with_fk_controls() -> bpy.types.Object:
+def auto_rig_pro_with_fk_controls(pole_turn: float = 0.0) -> bpy.types.Object:
     """An Auto-Rig Pro stand-in: its deform bones (`root.x`, `thigh.l`, `arm.l` ...) in an A-pose, each
     following its FK control (`c_root_master.x`, `c_thigh_fk.l`, `c_arm_fk.l` ...: the same rest,
     parented like the deform bones) by a Copy Transforms constraint. The limbs also have ARP's IK: the
     chains `arm_ik` -> `forearm_ik` and `thigh_ik` -> `leg_ik` (an IK constraint, no stretch) reaching for
     `c_hand_ik` / `c_foot_ik` (at the wrist / ankle, turned unlike the hand and foot) with the poles
-    `c_arms_pole` behind the elbow and `c_leg_pole` before the knee, the hand and foot following their
-    IK control, the toes `c_toes_ik`; each limb bone copies its IK bone, then its FK control with the
-    influence of `ik_fk_switch` on `c_hand_ik` / `c_foot_ik` (1 FK, 0 IK), generated at IK."""
+    `c_arms_pole` behind the elbow and `c_leg_pole` before the knee, at the pole angles that keep the
+    rest pose (as ARP sets them; `pole_turn` radians added: a chain that turns at rest), the hand and
+    foot following their IK control, the toes `c_toes_ik`; each limb bone copies its IK bone, then its
+    FK control with the influence of `ik_fk_switch` on `c_hand_ik` / `c_foot_ik` (1 FK, 0 IK),
+    generated at IK."""
     from mathutils import Vector
 
     from couch_addon.core.retarget_map import _ARP_CONTROLS
@@ -205,7 +207,7 @@ def auto_rig_pro_with_fk_controls() -> bpy.types.Object:
     for bone, (pole, angle) in poles.items():
         con = arm.pose.bones[bone].constraints.new("IK")
         con.target, con.subtarget = arm, f"c_{'hand' if bone.startswith('forearm') else 'foot'}_ik.{bone[-1]}"
-        con.pole_target, con.pole_subtarget, con.pole_angle = arm, pole, angle
+        con.pole_target, con.pole_subtarget, con.pole_angle = arm, pole, angle + pole_turn
         con.chain_count = 2
     for name in deform.values():
         if name in ik_source:
@@ -248,14 +250,26 @@ def test_auto_rig_pro_is_baked_onto_its_fk_controls() -> None:
     assert arm.pose.bones["c_foot_ik.l"]["ik_fk_switch"] == 1.0
 
 
-@pytest.mark.parametrize("variant", ["plain", "turned_scaled"])
+def test_auto_rig_pro_stand_in_keeps_its_rest_pose_in_ik() -> None:
+    """The stand-in's pole angles are Blender's: generated at IK, every limb is at rest."""
+    arm = auto_rig_pro_with_fk_controls()
+    bones = [b for s in "lr" for b in (f"arm.{s}", f"forearm.{s}", f"hand.{s}", f"thigh.{s}", f"leg.{s}")]
+    err = [np.linalg.norm(np.array(arm.pose.bones[b].tail) - np.array(arm.data.bones[b].tail_local)) for b in bones]
+    assert max(err) < 1e-5, dict(zip(bones, err, strict=True))
+    turned = auto_rig_pro_with_fk_controls(pole_turn=0.7)      # the other pole angles do turn the limbs
+    assert np.linalg.norm(np.array(turned.pose.bones["leg.l"].head) - np.array(turned.data.bones["leg.l"].head_local)
+                          ) > 0.02
+
+
+@pytest.mark.parametrize("variant", ["plain", "turned_scaled", "pole_angles_off_rest"])
 def test_auto_rig_pro_ik_controls_snap_to_the_fk_bake(variant: str) -> None:
     """After a bake onto the FK controls, switching Auto-Rig Pro's limbs to IK (`ik_fk_switch` 0) shows
-    the same pose: wrists, ankles, toes and palms within a millimetre of FK on every frame, elbows too
-    (the stand-in's IK does not stretch); with the IK controls' keys muted it is elsewhere."""
+    the same pose: wrists, ankles, toes and palms within a millimetre of FK on every frame, elbows and
+    knees too (the stand-in's IK does not stretch; Rigify's does, and its are within 2.4 cm), also where
+    the pole angles turn the limbs at rest; with the IK controls' keys muted it is elsewhere."""
     from couch_addon.blender.bake import action_fcurves
 
-    arm = auto_rig_pro_with_fk_controls()
+    arm = auto_rig_pro_with_fk_controls(pole_turn=0.7 if variant == "pole_angles_off_rest" else 0.0)
     arm.location = (-0.5, 0.3, 0.0)
     if variant != "plain":
         arm.rotation_euler = (0.0, 0.0, math.radians(50.0))
@@ -269,7 +283,8 @@ def test_auto_rig_pro_ik_controls_snap_to_the_fk_bake(variant: str) -> None:
     local, root = _test_motion(frames=12)
     action = bake_action(arm, local, root, bone_names=info.bone_names, rest_fix=info.rest_fix,
                          **info.control_options())
-    ends = ["hand.l", "hand.r", "foot.l", "foot.r", "toes_01.l", "toes_01.r", *info.palms, "forearm.l", "leg.r"]
+    ends = ["hand.l", "hand.r", "foot.l", "foot.r", "toes_01.l", "toes_01.r", *info.palms,
+            "forearm.l", "forearm.r", "leg.l", "leg.r"]
     frames = range(1, len(local) + 1)
 
     def heads() -> np.ndarray:
@@ -284,12 +299,10 @@ def test_auto_rig_pro_ik_controls_snap_to_the_fk_bake(variant: str) -> None:
     err = np.linalg.norm(heads() - fk, axis=-1)
     assert arm.pose.bones["c_hand_ik.l"]["ik_fk_switch"] == 0.0
     print(f"auto-rig pro IK snap ({variant}): wrists/ankles/toes/palms IK vs FK worst "
-          f"{err[:, :8].max() * 1000:.3f} mm; elbow {err[:, 8].max() * 1000:.3f} mm, "
-          f"knee {err[:, 9].max() * 1000:.1f} mm")
+          f"{err[:, :8].max() * 1000:.3f} mm; elbows {err[:, 8:10].max() * 1000:.3f} mm, "
+          f"knees {err[:, 10:].max() * 1000:.3f} mm")
     assert err[:, :8].max() < 1e-3, (ends[int(err[:, :8].max(0).argmax())], float(err.max()))
-    assert err[:, 8].max() < 1e-3, float(err[:, 8].max())
-    # Not yet: the stand-in's knee IK bends off the FK knee (20-45 cm measured; its pole angle, or the
-    # legs' pole placement, is still to be found), so knees are printed, not bounded.
+    assert err[:, 8:].max() < 1e-3, (ends[8 + int(err[:, 8:].max(0).argmax())], float(err[:, 8:].max()))
     for c in {c for c in info.ik_controls + info.poles if c}:
         for fc in [fc for fc in action_fcurves(action) if fc.data_path.startswith(f'pose.bones["{c}"]')]:
             fc.mute = True
