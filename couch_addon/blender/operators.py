@@ -1,7 +1,7 @@
 """The add-on's operators (`bpy.ops.couch.*`): every one does its work in `execute()`, so they run the
 same from the panel, from scripts and in background mode (`blender -b` or the bpy module).
 
-Long bakes. From the panel (a window), Bake is modal: the rollout runs on a worker thread
+Long bakes. From the panel (a window), Bake and Bake variants are modal: the rollout runs on a worker thread
 (`core.cancel.Worker`, numpy only), a timer shows its progress in the progress bar and status bar,
 Esc cancels it, and only a finished rollout is keyed, on the UI thread. Without a window `invoke`
 falls back to `execute()`. A script stops a blocking Bake or Bake variants with `cancel_check`
@@ -596,7 +596,7 @@ def _create_body(height: float, collection: bpy.types.Collection | None = None) 
 
 cancel_check: Callable[[float], bool] | None = None
 """A script's (or test's) hook: called with the fraction done during a blocking Bake or Bake variants;
-True cancels it (nothing changed, {'CANCELLED'}). In the UI, Esc cancels Bake instead."""
+True cancels it (nothing changed, {'CANCELLED'}). In the UI, Esc cancels Bake and Bake variants instead."""
 
 
 class _Progress:
@@ -683,19 +683,29 @@ _NAVIGATION_EVENTS = {"MIDDLEMOUSE", "WHEELUPMOUSE", "WHEELDOWNMOUSE", "MOUSEMOV
                       "TRACKPADPAN", "TRACKPADZOOM", "MOUSEROTATE", "MOUSESMARTZOOM"}
 
 
-class COUCH_OT_bake(_Operator):
-    """Synthesise the walk-up-and-sit motion and key it onto the armature as a new action (Esc cancels)"""
+class _ModalSynthesis(_Operator):
+    """An operator whose rollout runs blocking in `execute()` (scripts, background mode, the tests:
+    `cancel_check` can stop it) or, from the UI, on a worker thread with the progress bar and status
+    text updated by a timer and Esc cancelling it (nothing changed). Subclasses read and check their
+    inputs (`read`, an object with a pure-numpy `synthesise(progress)`) and change the scene only in
+    `apply`, on the UI thread, once the rollout finished uncancelled."""
 
-    bl_idname = "couch.bake"
-    bl_label = "Bake"
+    def read(self, context: bpy.types.Context) -> Any:
+        raise NotImplementedError
+
+    def progress_text(self, inputs: Any) -> str:
+        return rpt_("COUCH: synthesising")
+
+    def apply(self, context: bpy.types.Context, inputs: Any, result: Any, t0: float) -> set[str]:
+        raise NotImplementedError
 
     def run(self, context: bpy.types.Context) -> set[str]:
-        """The blocking path (scripts, background mode, the tests): `cancel_check` can stop it."""
+        """The blocking path: `cancel_check` can stop it."""
         t0 = time.perf_counter()
-        inputs = _BakeInputs(context)
-        with _Progress(context, "COUCH: synthesising") as progress:
-            motion = inputs.synthesise(progress)
-        return self.apply(context, inputs, motion, t0)
+        inputs = self.read(context)
+        with _Progress(context, self.progress_text(inputs)) as progress:
+            result = inputs.synthesise(progress)
+        return self.apply(context, inputs, result, t0)
 
     def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
         """From the UI: the rollout on a worker thread, the progress bar and status text updated by a
@@ -704,13 +714,14 @@ class COUCH_OT_bake(_Operator):
             return self.execute(context)
         self._t0 = time.perf_counter()
         try:
-            self._inputs = _BakeInputs(context)
+            self._inputs = self.read(context)
         except UserError as e:
             return self.fail(str(e))
         wm = context.window_manager
         self._worker = Worker(self._inputs.synthesise)
         self._timer = wm.event_timer_add(0.1, window=context.window)
-        self._progress = _Progress(context, rpt_("COUCH: synthesising (Esc cancels)")).__enter__()
+        self._progress = _Progress(context, rpt_("{} (Esc cancels)").format(self.progress_text(self._inputs)))
+        self._progress.__enter__()
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
@@ -719,8 +730,8 @@ class COUCH_OT_bake(_Operator):
         self._progress.__exit__()
 
     def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
-        """Esc asks the worker to stop; each timer tick shows its progress and, once it ended, keys the
-        motion (or reports the cancel / the error, the scene unchanged)."""
+        """Esc asks the worker to stop; each timer tick shows its progress and, once it ended, applies
+        the result (or reports the cancel / the error, the scene unchanged)."""
         if event.type == "ESC" and event.value == "PRESS":
             self._worker.job.cancel()
         if event.type != "TIMER":
@@ -731,18 +742,28 @@ class COUCH_OT_bake(_Operator):
         self._stop(context)
         error = self._worker.error
         if isinstance(error, Cancelled):
-            self.report({"WARNING"}, rpt_("Bake cancelled; nothing was changed"))
+            self.report({"WARNING"}, rpt_("{} cancelled; nothing was changed").format(self.bl_label))
             return {"CANCELLED"}
         if isinstance(error, UserError):
             return self.fail(str(error))
         if error is not None:
-            return self.fail(rpt_("Bake failed unexpectedly ({}: {}); nothing was changed.").format(
-                type(error).__name__, error))
+            return self.fail(rpt_("{} failed unexpectedly ({}: {}); nothing was changed.").format(
+                self.bl_label, type(error).__name__, error))
         try:
             with _undo_on_error():
                 return self.apply(context, self._inputs, self._worker.result, self._t0)
         except UserError as e:
             return self.fail(str(e))
+
+
+class COUCH_OT_bake(_ModalSynthesis):
+    """Synthesise the walk-up-and-sit motion and key it onto the armature as a new action (Esc cancels)"""
+
+    bl_idname = "couch.bake"
+    bl_label = "Bake"
+
+    def read(self, context: bpy.types.Context) -> _BakeInputs:
+        return _BakeInputs(context)
 
     def apply(self, context: bpy.types.Context, inputs: _BakeInputs, motion: Any, t0: float) -> set[str]:
         """Key the synthesised motion (the only step that changes the scene)."""
@@ -839,9 +860,46 @@ def sheet_path(path: str) -> str:
     return bpy.path.abspath(path)
 
 
-class COUCH_OT_bake_variants(_Operator):
+class _VariantInputs:
+    """Everything Bake variants needs, read and checked (the variants' contacts, starts and styles
+    drawn) before anything in the scene changes."""
+
+    def __init__(self, context: bpy.types.Context, count: int) -> None:
+        s = settings(context)
+        self.count = int(count) or int(s.variant_count)
+        self.chair, self.est = read_chair(context)
+        self.field = chair_field(self.est)
+        start, self.yaw = read_start(s, self.est, self.field)
+        contacts = read_contacts(s, self.est, self.field)
+        self.arm, self.info = read_armature(s)
+        self.body = self.info.body if self.info is not None else make_body(float(s.body_height))
+        self.models = load_models(context)
+        goal = sit_target(self.est, self.field, self.body)
+        self.tasks, self.starts, self.styles, self.labels = variant_inputs(
+            self.models, self.field, self.est, goal, contacts, start, self.yaw, self.count, int(s.seed),
+            float(s.variant_spread), str(s.style), bool(s.variant_styles))
+        self.seconds, self.stand_up, self.contact_lock = float(s.seconds), bool(s.stand_up), bool(s.contact_lock)
+
+    def synthesise(self, progress: Callable[[float], None]) -> list[Any]:
+        """The variants' motions, one batched rollout (pure numpy: safe on a worker thread); `progress`
+        may raise `Cancelled`."""
+        from ..core.batched_rollout import synthesize_variants
+
+        try:
+            motions = synthesize_variants(self.models, self.body, self.tasks, self.starts, self.yaw,
+                                          seconds=self.seconds, stand_up=self.stand_up,
+                                          contact_lock=self.contact_lock, styles=self.styles, progress=progress)
+        except ValueError as e:
+            raise UserError(f"Synthesis failed: {e}") from e
+        for k, m in enumerate(motions):
+            if not np.isfinite(m.local_rot).all() or not np.isfinite(m.pelvis).all():
+                raise UserError(f"Variant {k} has non-finite poses: try another seed or start.")
+        return motions
+
+
+class COUCH_OT_bake_variants(_ModalSynthesis):
     """Synthesise several takes at once (different ContactNet samples, optionally starts and styles), key each as
-    a take and draw a contact sheet of their seated poses to choose from"""
+    a take and draw a contact sheet of their seated poses to choose from (Esc cancels)"""
 
     bl_idname = "couch.bake_variants"
     bl_label = "Bake variants"
@@ -849,44 +907,28 @@ class COUCH_OT_bake_variants(_Operator):
     count: bpy.props.IntProperty(name="Variants", default=0, min=0, max=16,
                                  description="How many takes (0: the panel's Variants)")
 
-    def run(self, context: bpy.types.Context) -> set[str]:
-        from ..core.batched_rollout import synthesize_variants
+    def read(self, context: bpy.types.Context) -> _VariantInputs:
+        return _VariantInputs(context, int(self.count))
+
+    def progress_text(self, inputs: _VariantInputs) -> str:
+        return rpt_("COUCH: synthesising {} variants").format(inputs.count)
+
+    def apply(self, context: bpy.types.Context, inputs: _VariantInputs, motions: list[Any], t0: float) -> set[str]:
+        """Key each variant as a take and draw the contact sheet (the only step that changes the scene)."""
         from ..core.contact_sheet import contact_sheet
         from ..core.resample import resample_motion
         from .bake import bake_action, save_image, use_take
 
-        t0 = time.perf_counter()
         s = settings(context)
         scene = context.scene
-        count = int(self.count) or int(s.variant_count)
-        chair, est = read_chair(context)
-        field = chair_field(est)
-        start, yaw = read_start(s, est, field)
-        contacts = read_contacts(s, est, field)
-        arm, info = read_armature(s)
-        body = info.body if info is not None else make_body(float(s.body_height))
-        models = load_models(context)
-        goal = sit_target(est, field, body)
-        tasks, starts, styles, labels = variant_inputs(models, field, est, goal, contacts, start, yaw, count,
-                                                       int(s.seed), float(s.variant_spread), str(s.style),
-                                                       bool(s.variant_styles))
-        try:
-            with _Progress(context, f"COUCH: synthesising {count} variants") as progress:
-                motions = synthesize_variants(models, body, tasks, starts, yaw, seconds=float(s.seconds),
-                                              stand_up=bool(s.stand_up), contact_lock=bool(s.contact_lock),
-                                              styles=styles, progress=progress)
-        except ValueError as e:
-            raise UserError(f"Synthesis failed: {e}") from e
-        for k, m in enumerate(motions):
-            if not np.isfinite(m.local_rot).all() or not np.isfinite(m.pelvis).all():
-                raise UserError(f"Variant {k} has non-finite poses: try another seed or start.")
+        chair, arm, info, count = inputs.chair, inputs.arm, inputs.info, inputs.count
         fps = scene_fps(scene)
         names, rest_fix = (None, None) if arm is None else (list(info.bone_names), info.rest_fix)
         controls = {} if arm is None else info.control_options()
         if arm is None:
-            arm = _create_body(body.height, couch_collection(context))
+            arm = _create_body(inputs.body.height, couch_collection(context))
         actions = []
-        for k, (m, st, label) in enumerate(zip(motions, styles, labels, strict=True)):
+        for k, (m, st, label) in enumerate(zip(motions, inputs.styles, inputs.labels, strict=True)):
             local_rot, pelvis = resample_motion(m.local_rot, m.pelvis, m.fps, fps)
             actions.append(bake_action(arm, local_rot, pelvis, frame_start=int(s.frame_start),
                                        name=f"COUCH_{chair.name}_{s.seed}_v{k}", bone_names=names, rest_fix=rest_fix,
@@ -899,7 +941,7 @@ class COUCH_OT_bake_variants(_Operator):
         scene.frame_start = min(scene.frame_start, int(s.frame_start))
         scene.frame_end = max(scene.frame_end, last)
         s.armature = arm
-        sheet = contact_sheet(motions, est.pose, field.vertices, field.faces)
+        sheet = contact_sheet(motions, inputs.est.pose, inputs.field.vertices, inputs.field.faces)
         path = sheet_path(str(s.variant_sheet_path))
         try:
             image = save_image(sheet, VARIANT_SHEET, path)

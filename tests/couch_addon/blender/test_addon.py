@@ -440,6 +440,7 @@ def test_bake_reports_progress_and_timing(addon: Any, monkeypatch: pytest.Monkey
     monkeypatch.setattr(ops, "synthesize", spy)
     reports: list[tuple[set[str], str]] = []
     stub = type("Stub", (), {"run": ops.COUCH_OT_bake.run, "apply": ops.COUCH_OT_bake.apply,
+                             "read": ops.COUCH_OT_bake.read, "progress_text": ops.COUCH_OT_bake.progress_text,
                              "fail": ops._Operator.fail, "bl_label": "Bake",
                              "report": lambda self, kind, text: reports.append((kind, text))})()
     assert ops._Operator.execute(stub, bpy.context) == {"FINISHED"}

@@ -51,7 +51,8 @@ def _call(op: type, **props: Any) -> tuple[set[str], list[tuple[set[str], str]]]
     reports: list[tuple[set[str], str]] = []
     if op is ops.COUCH_OT_heatmap:
         props = {"remove": False, **props}
-    helpers = {k: v for k, v in vars(op).items() if callable(v) and k not in ("invoke", "modal", "poll")}
+    helpers = {k: v for klass in reversed(op.__mro__) if issubclass(klass, ops._Operator)   # inherited too
+               for k, v in vars(klass).items() if callable(v) and k not in ("invoke", "modal", "poll", "execute")}
     stub = type("Stub", (), {**helpers, "run": op.run, "fail": ops._Operator.fail, "bl_label": op.bl_label, **props,
                              "report": lambda self, kind, text: reports.append((kind, text))})()
     return ops._Operator.execute(stub, bpy.context), reports

@@ -42,6 +42,7 @@ class _Context:
 
     def __init__(self) -> None:
         self.timers_removed = 0
+        self.shown: list[float] = []      # the fractions modal() put on the progress bar
         self.window_manager = SimpleNamespace(event_timer_remove=lambda _t: self._removed())
 
     def _removed(self) -> None:
@@ -51,27 +52,40 @@ class _Context:
         return getattr(bpy.context, name)
 
 
-def _modal_bake(esc_after_ticks: int | None) -> tuple[set[str], list[tuple[set[str], str]], int, _Context]:
-    """Run COUCH_OT_bake's invoke-time set-up and modal() on a stand-in operator: timer ticks every
-    20 ms, Esc pressed after `esc_after_ticks` ticks (None: never), until modal() ends."""
+class _Shown:
+    """A progress bar that also records what it was shown."""
+
+    def __init__(self, bar: Any, shown: list[float]) -> None:
+        self.bar, self.shown = bar, shown
+
+    def __call__(self, fraction: float) -> None:
+        self.shown.append(fraction)
+        self.bar(fraction)
+
+    def __exit__(self, *args: object) -> None:
+        self.bar.__exit__(*args)
+
+
+def _modal_bake(esc_after_ticks: int | None, op_class: type = ops.COUCH_OT_bake, **props: Any
+                ) -> tuple[set[str], list[tuple[set[str], str]], int, _Context]:
+    """Run `op_class`'s invoke-time set-up and modal() on a stand-in operator (with `props`): timer
+    ticks every 20 ms, Esc pressed after `esc_after_ticks` ticks (None: never), until modal() ends."""
     reports: list[tuple[set[str], str]] = []
-    op = SimpleNamespace(report=lambda kind, text: reports.append((kind, text)), bl_label="Bake")
+    op = SimpleNamespace(report=lambda kind, text: reports.append((kind, text)), bl_label=op_class.bl_label, **props)
     op.fail = lambda message: ops._Operator.fail(op, message)
-    op.apply = lambda *a: ops.COUCH_OT_bake.apply(op, *a)
-    op._stop = lambda c: ops.COUCH_OT_bake._stop(op, c)
+    op.apply = lambda *a: op_class.apply(op, *a)
+    op._stop = lambda c: op_class._stop(op, c)
     context = _Context()
     op._t0 = time.perf_counter()
-    op._inputs = ops._BakeInputs(bpy.context)
+    op._inputs = op_class.read(op, bpy.context)
     op._worker, op._timer = Worker(op._inputs.synthesise), object()
-    op._progress = ops._Progress(bpy.context, "test").__enter__()
+    op._progress = _Shown(ops._Progress(bpy.context, op_class.progress_text(op, op._inputs)).__enter__(), context.shown)
     ticks = 0
     while True:
         if esc_after_ticks is not None and ticks == esc_after_ticks:
-            assert ops.COUCH_OT_bake.modal(op, context, SimpleNamespace(type="ESC", value="PRESS")) == {
-                "RUNNING_MODAL"}
-        assert ops.COUCH_OT_bake.modal(op, context, SimpleNamespace(type="MOUSEMOVE", value="NOTHING")) == {
-            "PASS_THROUGH"}
-        result = ops.COUCH_OT_bake.modal(op, context, SimpleNamespace(type="TIMER", value="NOTHING"))
+            assert op_class.modal(op, context, SimpleNamespace(type="ESC", value="PRESS")) == {"RUNNING_MODAL"}
+        assert op_class.modal(op, context, SimpleNamespace(type="MOUSEMOVE", value="NOTHING")) == {"PASS_THROUGH"}
+        result = op_class.modal(op, context, SimpleNamespace(type="TIMER", value="NOTHING"))
         if result != {"RUNNING_MODAL"}:
             return result, reports, ticks, context
         ticks += 1
@@ -115,3 +129,31 @@ def test_a_script_cancels_bake_variants_and_nothing_changes(monkeypatch: pytest.
     monkeypatch.setattr(ops, "cancel_check", None)
     assert bpy.ops.couch.bake_variants() == {"FINISHED"}
     assert len([a for a in bpy.data.actions if a.name.startswith("COUCH_")]) == 2
+
+
+def test_modal_bake_variants_cancels_on_esc_and_otherwise_bakes() -> None:
+    """Bake variants from the panel takes the same modal path: the batched rollout on a worker, Esc
+    stops it (no take, body, image or sheet file: the scene as it was), and without Esc it keys every
+    variant as a take and draws the contact sheet, with the worker's progress shown meanwhile."""
+    s = bpy.context.scene.couch
+    ready_scene(s, seconds=30.0)
+    s.variant_count = 2
+    before = _snapshot()
+    t0 = time.perf_counter()
+    result, reports, ticks, context = _modal_bake(2, ops.COUCH_OT_bake_variants, count=0)
+    cancelled_in = time.perf_counter() - t0
+    assert result == {"CANCELLED"} and reports == [
+        ({"WARNING"}, "Bake variants cancelled; nothing was changed")], reports
+    assert context.timers_removed == 1 and _snapshot() == before and ops.VARIANT_SHEET not in bpy.data.images
+    assert context.shown and max(context.shown) < 0.5, context.shown     # stopped early in the 30 s rollout
+    s.seconds = 4.0
+    t0 = time.perf_counter()
+    result, reports, ticks, context = _modal_bake(None, ops.COUCH_OT_bake_variants, count=0)
+    print(f"modal bake variants: 2 x 30 s cancelled after {cancelled_in:.2f} s; 2 x 4 s baked in "
+          f"{time.perf_counter() - t0:.2f} s over {ticks} timer ticks")
+    assert result == {"FINISHED"} and reports[0][1].startswith("Baked 2 takes"), reports
+    assert ticks >= 1 and context.timers_removed == 1
+    assert context.shown == sorted(context.shown) and any(0.0 < f < 1.0 for f in context.shown), context.shown
+    takes = sorted(a.name for a in bpy.data.actions if a.name.startswith("COUCH_"))
+    assert len(takes) == 2 and s.armature.animation_data.action.name == takes[0], takes
+    assert ops.VARIANT_SHEET in bpy.data.images
