@@ -90,6 +90,12 @@ class _Tracks:
     goal_action: np.ndarray
     length: np.ndarray      # (N,) each track's own length
 
+    @staticmethod
+    def of_goal(tracks: list[Track], length: int) -> np.ndarray:
+        """(N, length, 3) each track's `control_goal`, padded with its last frame."""
+        return np.stack([np.concatenate([g, np.repeat(g[-1:], length - len(g), 0)])
+                         for g in (t.control_goal() for t in tracks)])
+
     @classmethod
     def of(cls, tracks: list[Track], pad: int) -> _Tracks:
         p = max(len(t) for t in tracks) + pad
@@ -313,7 +319,8 @@ class _FrameTables:
         root = np.zeros((n, total + 1, 3))
         root[..., :2] = tr.xy[:, :total + 1]
         yaw = tr.yaw[:, :total + 1].copy()
-        dist = np.linalg.norm((tr.goal_pos[:, :total + 1] - root)[..., :2], axis=-1)
+        goal = _Tracks.of_goal(tracks, tr.xy.shape[1])[:, :total + 1]      # Track.control_goal
+        dist = np.linalg.norm((goal - root)[..., :2], axis=-1)
         near = dist < F.CONTROL_RADIUS
         stand = np.array([t.stand_start if t.stand_start is not None else -1 for t in tracks])
         frame = np.arange(total + 1)

@@ -33,8 +33,9 @@ def _segment_hits_rect(a: np.ndarray, b: np.ndarray, lo: np.ndarray, hi: np.ndar
 
 
 def plan_path(start: np.ndarray, goal: np.ndarray, rect_lo: np.ndarray, rect_hi: np.ndarray,
-              margin: float = 0.15) -> np.ndarray:
-    """Shortest polyline from start to goal around an obstacle rectangle, corners rounded.
+              margin: float = 0.15, rounded: bool = True) -> np.ndarray:
+    """Shortest polyline from start to goal around an obstacle rectangle, corners rounded (unless
+    `rounded` is False: `approach_path` rounds it once with its last leg).
 
     The obstacle is the chair footprint already grown by the body radius; waypoints sit on the
     corners of a rectangle `margin` larger, so rounding the corners never cuts into the chair.
@@ -62,6 +63,23 @@ def plan_path(start: np.ndarray, goal: np.ndarray, rect_lo: np.ndarray, rect_hi:
     while order[-1] != 0:
         order.append(int(prev[order[-1]]))
     poly = np.array([nodes[i] for i in reversed(order)])
+    return round_corners(poly) if rounded else poly
+
+
+MIN_LAST_LEG = 0.4     # m: the shortest last leg towards the chair worth walking (`approach_path`)
+
+
+def approach_path(start: np.ndarray, approach_far: np.ndarray, approach: np.ndarray, rect_lo: np.ndarray,
+                  rect_hi: np.ndarray) -> np.ndarray:
+    """The walk to a chair: around the footprint to `approach_far` (clear in front of it), then on
+    towards it to `approach` where that is further on, every corner rounded. The last leg used to
+    be appended after the rounding: a start beside or behind the chair met it at a 90 degree
+    corner, the root turned in one frame (up to 27 m/s², a shoulder pop; issue 12). A leg shorter
+    than MIN_LAST_LEG is left out: 0.1 m (the usual case) cannot round a 50-110 degree corner, and
+    the turn segment after the walk (`walk_track`) curves onto the stand point smoothly instead."""
+    poly = plan_path(start, approach_far, rect_lo, rect_hi, rounded=False)
+    if approach_far[1] < approach[1] - MIN_LAST_LEG:
+        poly = np.vstack([poly, approach])
     return round_corners(poly)
 
 
@@ -148,13 +166,15 @@ def walk_track(path: np.ndarray, speed: float, start_yaw: float | None, end_xy: 
     yaw_path = np.convolve(np.pad(yaw_path, k, mode="edge"), kernel, mode="valid")
 
     v_end = arrive_speed if turn_time > 0 else 0.0
-    s_list, s = [], 0.0
+    s_list, s = [0.0], 0.0
     while s < length - 1e-4 and len(s_list) < 10 * FPS * 60:
+        v = min(speed, np.sqrt(0.05 + 2 * accel * s), np.sqrt(v_end**2 + 2 * accel * max(length - s, 0.0)))
+        s += max(v, 0.05) / FPS
         s_list.append(s)
-        v = min(speed, np.sqrt(0.05 + 2 * accel * s), np.sqrt(v_end**2 + 2 * accel * (length - s)))
-        s = min(length, s + max(v, 0.05) / FPS)
-    s_list.append(length)
-    s_arr = np.array(s_list)
+    # The last step overshoots the end: the whole profile is scaled onto the path (a fraction of a
+    # per cent of speed), where clamping it made the last step a stub (speed 0.4 -> 0.07 -> 0.35
+    # m/s into the turn, a jerk in the root; issue 12).
+    s_arr = np.array(s_list) * (length / max(s_list[-1], 1e-9))
     walk_xy = np.stack([np.interp(s_arr, arc, pts[:, i]) for i in range(2)], -1)
     walk_yaw = np.interp(s_arr, arc, yaw_path)
 
@@ -173,11 +193,15 @@ def walk_track(path: np.ndarray, speed: float, start_yaw: float | None, end_xy: 
         n = max(2, int(round(turn_time * FPS)))
         u = np.arange(1, n + 1) / n
         p0, p1 = walk_xy[-1], np.asarray(end_xy, float)
-        m0 = facing_direction(walk_yaw[-1]) * v_end * turn_time
+        # The turn starts with the walk's last velocity and turning rate (its direction from the
+        # path's last step, not the smoothed heading, which lags it at a corner): the root and the
+        # heading carry on without a kink (the heading's rate used to drop from ~110 deg/s to 0).
+        last = walk_xy[-1] - walk_xy[-2] if len(walk_xy) > 1 else facing_direction(walk_yaw[-1])
+        m0 = last / max(np.linalg.norm(last), 1e-9) * v_end * turn_time
         h00, h10, h01 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2
         xy.append(h00[:, None] * p0 + h10[:, None] * m0 + h01[:, None] * p1)
         y1 = turn_to(end_yaw, float(walk_yaw[-1]))
-        w = u * u * (3 - 2 * u)
-        yaw.append(walk_yaw[-1] + (y1 - walk_yaw[-1]) * w)
+        rate = float(walk_yaw[-1] - walk_yaw[-2]) * FPS if len(walk_yaw) > 1 else 0.0
+        yaw.append(h00 * walk_yaw[-1] + h10 * rate * turn_time + h01 * y1)
     xy_all, yaw_all = np.concatenate(xy), np.concatenate(yaw)
     return RootTrack(xy_all, yaw_all, n_idle, len(xy_all) - 1)

@@ -21,7 +21,7 @@ from . import features as F
 from . import sensors
 from .mesh_field import MeshField
 from .nets import Models
-from .path import plan_path, turn_to, walk_track
+from .path import approach_path, turn_to, walk_track
 from .postprocess import contact_weights, lock_contacts
 from .procedural_chairs import chair_to_world, world_to_chair
 from .skeleton import (
@@ -93,9 +93,21 @@ class Track:
     seated: int
     stand_start: int | None = None
     stood: int | None = None
+    walk_end: int | None = None      # the walk away stops here (standing still after it)
 
     def __len__(self) -> int:
         return len(self.xy)
+
+    def control_goal(self) -> np.ndarray:
+        """(T, 3) the goal ControlNet's reach is measured from: the seat, also after the stand-up
+        starts (the track's goal then leaves for the walk's end, 3 m in GOAL_BLEND frames, and
+        measured from it the control signal dropped from 0.64 to 0 in two frames, a 30-56 m/s²
+        head pop at every stand-up with contacts; issue 12). CONTROL_FADE eases it out instead."""
+        if self.stand_start is None:
+            return self.goal_pos
+        out = self.goal_pos.copy()
+        out[self.stand_start:] = self.goal_pos[self.stand_start - 1]
+        return out
 
     def window(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The 61-frame window around frame i (clamped at the track's ends): its frame indices,
@@ -120,9 +132,7 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     stand = goal_c[:2] + np.array([0.0, -SIT_BACKUP])
     approach_far = np.array([stand[0], min(lo[1] - grow - 0.2, stand[1] - 0.6)])
     approach = stand + np.array([0.0, -0.5])
-    path = plan_path(start_c, approach_far, lo - grow, hi + grow)
-    if approach_far[1] < approach[1] - 0.05:
-        path = np.vstack([path, approach])
+    path = approach_path(start_c, approach_far, approach, lo - grow, hi + grow)
     walk = walk_track(path, WALK_SPEED, float(start_yaw - pose[3]), stand, 0.0, idle_before=IDLE_BEFORE,
                       turn_time=TURN_SECONDS)
     xy, yaw = [walk.xy], [walk.yaw]
@@ -141,7 +151,7 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
     xy.append(stand + u * (goal_c[:2] - stand))
     yaw.append(np.zeros(len(t)))
     labels.append(np.repeat(SIT[None], len(t), 0))
-    stand_start = stood = None
+    stand_start = stood = walk_end = None
     leave_end, leave_yaw = None, 0.0
     if stand_up:
         stand_start = sit_start + len(t)
@@ -164,6 +174,7 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
         yaw.append(leave.yaw)
         labels.append(lab)
         leave_end, leave_yaw = leave.xy[-1], float(leave.yaw[-1])
+        walk_end = stood + leave.move_end
     xy_c, yaw_c, act = np.concatenate(xy), np.concatenate(yaw), np.concatenate(labels)
     if len(xy_c) < frames:     # hold the last state (seated, or standing where the walk ended)
         pad = frames - len(xy_c)
@@ -190,7 +201,8 @@ def plan_track(scene: Scene, body: Body, start: np.ndarray, start_yaw: float, fr
         turn = turn_to(leave_yaw + pose[3], float(scene.goal_yaw)) - float(scene.goal_yaw)
         goal_yaw[stand_start:] += w[:, 0] * turn
         goal_action[stand_start:] += w * (np.array([0.0, 1.0, 0.0]) - goal_action[stand_start:])
-    return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood)
+    return Track(world_xy, world_yaw, act, goal_pos, goal_yaw, goal_action, sit_start, seated, stand_start, stood,
+                 walk_end)
 
 
 @dataclass
@@ -236,7 +248,7 @@ def standing_state(body: Body, start: np.ndarray, yaw: float) -> State:
 def control_active(i: int, st: State, scene: Scene, track: Track) -> np.ndarray:
     """(2,) which hands ControlNet drives at frame i: a contact, near the seat goal, before standing
     up (and over the CONTROL_FADE frames the signal eases out, `control_weight`)."""
-    near = np.linalg.norm((track.goal_pos[i] - st.root)[:2]) < F.CONTROL_RADIUS
+    near = np.linalg.norm((track.control_goal()[i] - st.root)[:2]) < F.CONTROL_RADIUS
     seat_goal = track.stand_start is None or i < track.stand_start + CONTROL_FADE
     return ~np.isnan(scene.contacts[:, 0]) & near & seat_goal
 
@@ -269,7 +281,7 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         control = control if control is not None else np.zeros(F.CONTROL_SIZE)
         control = _anchor_control(_mask_control(control, active), st, scene, active)
         if active.any():
-            dist = float(np.linalg.norm((track.goal_pos[i] - st.root)[:2]))
+            dist = float(np.linalg.norm((track.control_goal()[i] - st.root)[:2]))
             stand = -1 if track.stand_start is None else track.stand_start
             control = np.asarray(control, np.float64) * float(control_weight(i, dist, stand))
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)
@@ -333,7 +345,9 @@ def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple
     nxt = i + 1
     if track.stand_start is not None and nxt >= track.stand_start:
         if track.stood is not None and nxt >= track.stood:
-            return _walk_phase(predicted), False
+            # The walk away ends standing still: the cycle eases to its nearer end and stays 0,
+            # as before the sit-down (wrapping 0.95 -> 0 as the root stopped, the head popped).
+            return _ease_walk_phase(nxt, _walk_phase(predicted), track.walk_end), False
         clock = 1.0 - (nxt - track.stand_start) / (STAND_SECONDS * F.FPS)
         prev = st.phase if st.sitting else 1.0
         fastest = prev - 1.0 / (STAND_FASTEST_SECONDS * F.FPS)
@@ -343,14 +357,18 @@ def phase_clock(i: int, predicted: np.ndarray, st: State, track: Track) -> tuple
         prev = st.phase if st.sitting else 0.0
         fastest = prev + 1.0 / (SIT_FASTEST_SECONDS * F.FPS)
         return _clip(min(float(max(predicted[0], clock, prev)), fastest), 0.0, 1.0), True
-    pause = track.sit_start - SIT_PAUSE
-    if nxt >= pause:
-        return 0.0, False
-    walk = _walk_phase(predicted)
-    if nxt >= pause - WALK_PHASE_FADE:
-        w = (nxt - pause + WALK_PHASE_FADE + 1) / (WALK_PHASE_FADE + 1)
-        return walk + ((1.0 - 1e-6 if walk >= 0.5 else 0.0) - walk) * w, False
-    return walk, False
+    return _ease_walk_phase(nxt, _walk_phase(predicted), track.sit_start - SIT_PAUSE), False
+
+
+def _ease_walk_phase(nxt: int, walk: float, stop: int | None) -> float:
+    """The walk cycle at frame `nxt`, eased to its nearer end over the WALK_PHASE_FADE frames
+    before `stop` (None: never) and 0 from there on (standing still)."""
+    if stop is None or nxt < stop - WALK_PHASE_FADE:
+        return walk
+    if nxt >= stop:
+        return 0.0
+    w = (nxt - stop + WALK_PHASE_FADE + 1) / (WALK_PHASE_FADE + 1)
+    return walk + ((1.0 - 1e-6 if walk >= 0.5 else 0.0) - walk) * w
 
 
 def _clip(v: float, lo: float, hi: float) -> float:

@@ -27,10 +27,10 @@ from couch_addon.core.skeleton import (
     smoothstep,
 )
 from model_export.data.capture_format import FPS, SEATED_STYLES
+from couch_addon.core.path import approach_path
 from model_export.data.synth.locomotion import (
     left_of,
     plan_footsteps,
-    plan_path,
     walk_track,
 )
 from model_export.data.synth.pose import Controls, pelvis_rotation, solve, trunk_locals
@@ -278,9 +278,7 @@ def generate(index: int, seed: int) -> dict:
     # Walk to a point clear of the chair in front of it, on towards it, then turn and step back.
     approach_far = np.array([geo.stand_xy[0], min(lo[1] - grow - 0.2, geo.stand_xy[1] - 0.6)])
     approach = geo.stand_xy + np.array([0.0, -0.5])
-    path = plan_path(plan.start_xy, approach_far, lo - grow, hi + grow)
-    if approach_far[1] < approach[1] - 0.05:
-        path = np.vstack([path, approach])
+    path = approach_path(plan.start_xy, approach_far, approach, lo - grow, hi + grow)
     turn_time = max(1.3, 3.2 * step_t)
     first_dir = path[1] - path[0]
     start_yaw = float(np.arctan2(first_dir[0], -first_dir[1])) + plan.start_yaw
