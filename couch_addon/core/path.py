@@ -75,10 +75,15 @@ def approach_path(start: np.ndarray, approach_far: np.ndarray, approach: np.ndar
     towards it to `approach` where that is further on, every corner rounded. The last leg used to
     be appended after the rounding: a start beside or behind the chair met it at a 90 degree
     corner, the root turned in one frame (up to 27 m/s², a shoulder pop; issue 12). A leg shorter
-    than MIN_LAST_LEG is left out: 0.1 m (the usual case) cannot round a 50-110 degree corner, and
-    the turn segment after the walk (`walk_track`) curves onto the stand point smoothly instead."""
+    than MIN_LAST_LEG that turns off the walk by over 20 degrees is left out: 0.1 m (the usual
+    case) cannot round a 50-110 degree corner, and the turn segment after the walk (`walk_track`)
+    curves onto the stand point smoothly instead; a straight-on leg is kept (without it a start in
+    front crossed its feet in the turn for 14 frames)."""
     poly = plan_path(start, approach_far, rect_lo, rect_hi, rounded=False)
-    if approach_far[1] < approach[1] - MIN_LAST_LEG:
+    leg = np.asarray(approach, float) - np.asarray(approach_far, float)
+    last = poly[-1] - poly[-2]
+    cos = float(leg @ last) / max(float(np.linalg.norm(leg) * np.linalg.norm(last)), 1e-12)
+    if leg[1] > 0.05 and (leg[1] > MIN_LAST_LEG or cos > np.cos(np.radians(20.0))):    # a long or straight-on leg
         poly = np.vstack([poly, approach])
     return round_corners(poly)
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .ik import two_bone_ik
-from .metrics import Sdf
+from .metrics import Sdf, capsule_samples
 from .skeleton import (
     CAPSULES,
     JOINT_INDEX,
@@ -318,15 +318,47 @@ def _descends(j: int, ancestor: int) -> bool:
     return False
 
 
+SEAT_CAPSULES = frozenset({("L_Hip", "R_Hip"), ("Pelvis", "Spine2"), ("L_Hip", "L_Knee"), ("R_Hip", "R_Knee")})
+SEAT_TOLERANCE = 0.005         # m: a seated pelvis or thigh capsule may rest this far into the seat
+SEAT_LIFT_FRAMES = 20          # frames: the seat lift changes by at most its peak over this many per frame
+SEAT_ON = (0.2, 0.6)           # sit phase: the lift comes in between these (the hips reach the seat late)
+
+
+def seat_lift(joints: np.ndarray, height: float, sdf: Sdf, seated: np.ndarray) -> np.ndarray:
+    """(T,) how far (m) to raise the body so its pelvis and thigh capsules rest on the seat instead
+    of inside it (issue 12: the raw networks sink 1.4-9 cm, the capture's own sitters 3-4 cm at its
+    pelvis clearance; this is post-processing, the raw figure is reported beside it). `seated` (T,)
+    in [0, 1] gates it (the sit phase: only a sitting body is lifted). Never below what each frame
+    needs (within SEAT_TOLERANCE), eased so it changes smoothly (no pop)."""
+    pts, radii, names = capsule_samples(joints, height)
+    ids = [i for i, n in enumerate(names) if n in SEAT_CAPSULES]
+    pts, radii = pts[:, ids], radii[ids]
+    lift = np.zeros(len(joints))
+    for _ in range(3):      # a lift changes what the seat's edges see: settle it
+        moved = pts + np.array([0.0, 0.0, 1.0]) * lift[:, None, None, None]
+        depth = np.maximum(radii[None, :, None] - sdf(moved), 0.0).max(axis=(1, 2))
+        lift = lift + np.maximum(depth - SEAT_TOLERANCE, 0.0) * seated
+    peak = float(lift.max())
+    if peak < 1e-6:
+        return np.zeros(len(joints))
+    return _ease(lift / peak, SEAT_LIFT_FRAMES) * peak
+
+
 def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contacts: np.ndarray,
                   weights: np.ndarray, foot_contact: np.ndarray | None = None, sdf: Sdf | None = None,
-                  ) -> tuple[np.ndarray, np.ndarray]:
+                  seated: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pin the palms (and, with `foot_contact` (T, 2), the feet): returns new local rotations
     (T, 24, 3, 3) and world joints (T, 24, 3). `weights` (T, 2) from `contact_weights`; the palm
     goes `weight` of the way to its target (`palm_targets`: the contact lifted off the surface by
     a palm radius, along `sdf`'s gradient when a world distance function is given); the reach is
     shared by collar, spine and elbow within their limits; a foot in contact stays where it landed
-    (pushed out of the chair when `sdf` says it landed inside)."""
+    (pushed out of the chair when `sdf` says it landed inside). With `seated` (T,) weights and an
+    `sdf`, the body is first raised out of the seat (`seat_lift`, on the pose before the pins), the
+    pins then solved on it. One round: the feet staying on the floor turn the thighs down as the
+    hips rise, and lifting again for the thighs diverged (8-12 cm, measured on the fixed scenes)."""
+    if seated is not None and sdf is not None:
+        _, joints = forward_kinematics(local_rot, pelvis, body.offsets)
+        pelvis = pelvis + np.outer(seat_lift(joints, body.height, sdf, seated), [0.0, 0.0, 1.0])
     glob, joints = forward_kinematics(local_rot, pelvis, body.offsets)
     glob = glob.copy()
     targets = palm_targets(contacts, body.height, sdf)

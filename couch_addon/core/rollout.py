@@ -22,7 +22,7 @@ from . import sensors
 from .mesh_field import MeshField
 from .nets import Models
 from .path import approach_path, turn_to, walk_track
-from .postprocess import contact_weights, lock_contacts
+from .postprocess import SEAT_ON, contact_weights, lock_contacts
 from .procedural_chairs import chair_to_world, world_to_chair
 from .skeleton import (
     JOINT_INDEX,
@@ -616,8 +616,9 @@ def finish_motion(out: dict[str, np.ndarray], body: Body, scene: Scene, frames: 
         if offsets is not None:
             seated_now = style_weights(frames, seated, stand_start) > 0
             feet |= seated_now[:, None] & np.array(PLANTED_FEET.get(style, (True, True)))[None]
+        seated_w = smoothstep((sit_phase(out) - SEAT_ON[0]) / (SEAT_ON[1] - SEAT_ON[0]))
         local, joints = lock_contacts(local, joints[:, 0], body, scene.contacts, weights, feet,
-                                      sdf=sensors.posed_sdf(scene.field, scene.chair_pose))
+                                      sdf=sensors.posed_sdf(scene.field, scene.chair_pose), seated=seated_w)
     return Motion(local, joints[:, 0].copy(), joints, out["phase"], out["hand_phase"], out["sitting"],
                   scene.contacts.copy(), out["events"])
 

@@ -513,8 +513,12 @@ def generate(index: int, seed: int) -> dict:
     up = np.array([0.0, 0.0, 1.0])
     contacts = np.full((2, 3), np.nan)
     hand_phase = np.zeros((n, 2))
-    # Hands hang (moving with the trunk) until the thighs come level, then settle on the thighs.
-    settle = ramp(t, t_drop0 + 0.55 * drop_len, t_seated + 0.3)
+    # Hands hang (moving with the trunk) until the thighs come level, then settle on the thighs,
+    # and leave them again as the body rises (push off, then hang): held on a thigh that turns
+    # upright, the arm was stretched to the IK's soft limit (elbow 5.7-6.4 deg at every stand-up,
+    # and PoseNet learned it; issue 12, real takes never below 13.8).
+    settle = ramp(t, t_drop0 + 0.55 * drop_len, t_seated + 0.3) - ramp(t, t_rise0 + 0.15 * rise_len,
+                                                                        t_rise0 + 0.6 * rise_len)
     for side in range(2):
         sign = 1.0 if side == 0 else -1.0
         s = "LR"[side]

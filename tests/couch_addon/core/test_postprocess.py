@@ -195,3 +195,30 @@ def test_push_out_lifts_points_inside_a_surface_and_leaves_the_rest() -> None:
     np.testing.assert_allclose(out[2], pts[2])                              # far enough: untouched
     np.testing.assert_allclose(out[0, :2], pts[0, :2], atol=1e-6)           # straight up off the top
     assert out[3, 0] == pytest.approx(0.32, abs=2e-3) and out[3, 2] == pytest.approx(0.3, abs=1e-6)   # out the side
+
+
+def test_a_body_sunk_into_the_seat_is_lifted_onto_it_smoothly() -> None:
+    """Issue 12 (post-processing; the raw figure is reported beside it): a seated body whose hips are
+    4 cm inside a flat seat is raised until its pelvis and thigh capsules rest within SEAT_TOLERANCE,
+    the lift eased in and out (no pop) and only where `seated` says so."""
+    from couch_addon.core.metrics import capsule_samples
+
+    local, pelvis, joints = standing_clip()
+    pts, radii, names = capsule_samples(joints[:1], BODY.height)
+    ids = [i for i, n in enumerate(names) if n in P.SEAT_CAPSULES]
+    seat = float((pts[0, ids, :, 2] - radii[ids, None]).min()) + 0.04     # the lowest capsule 4 cm in
+
+    def sdf(p: np.ndarray) -> np.ndarray:
+        return p[..., 2] - seat                         # a flat seat top, solid below
+
+    seated = np.zeros(T)
+    seated[25:30] = 1.0
+    lift = P.seat_lift(joints, BODY.height, sdf, seated)
+    assert max(lift[0], lift[-1]) < 0.05 * lift.max()               # only around the seated frames
+    raised = joints + np.outer(lift, [0.0, 0.0, 1.0])[:, None]
+    pts, radii, names = capsule_samples(raised, BODY.height)
+    depth = np.maximum(radii[None, ids, None] - sdf(pts[:, ids]), 0.0).max(axis=(1, 2))
+    assert depth[25:30].max() <= P.SEAT_TOLERANCE + 1e-6
+    assert 0.034 < lift[27] < 0.036
+    assert np.abs(np.diff(lift)).max() <= lift.max() / P.SEAT_LIFT_FRAMES + 1e-9    # eased
+    assert accelerations(raised[:, :1], 30.0).max() < 10.0

@@ -105,8 +105,12 @@ def test_contact_lock_pins_palms_and_feet(models, chair_scene) -> None:
     d_raw, d_lock = contact_distances(raw.joints, target), contact_distances(locked.joints, target)
     assert np.all(d_lock < 0.01) and np.all(d_lock <= d_raw + 1e-9)
     assert bone_length_spread(locked.joints) < 1e-6
-    # The pelvis is untouched (the lock turns limbs, and the trunk at Spine1 for far contacts).
-    assert np.allclose(raw.joints[:, [0, 3]], locked.joints[:, [0, 3]])
+    # The pelvis is untouched (the lock turns limbs, and the trunk at Spine1 for far contacts) but
+    # for the seat lift (issue 12), which only raises it, and only while sitting.
+    lift = locked.joints[:, [0, 3]] - raw.joints[:, [0, 3]]
+    assert np.allclose(lift[..., :2], 0.0) and lift[..., 2].min() > -1e-9 and lift[..., 2].max() < 0.10
+    assert np.allclose(lift[..., 2], lift[:, :1, 2])
+    assert np.allclose(lift[:locked.events[0]], 0.0)                    # none before the sit-down
     assert np.allclose(raw.joints[:90, 15], locked.joints[:90, 15])        # no lean while walking up
     # Feet that the network labels in contact do not slide once locked.
     feet = locked.joints[:, [10, 11], :2]

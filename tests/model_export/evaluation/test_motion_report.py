@@ -11,7 +11,7 @@ import pytest
 
 from model_export.data.reference_mocap import reference_figures, reference_file
 from model_export.data.synth.__main__ import synthesize
-from model_export.evaluation.motion_report import load_clip, main
+from model_export.evaluation.motion_report import clip_quality, load_clip, main
 
 needs_cmu = pytest.mark.skipif(not reference_file().is_file(), reason="the CMU reference take is not here")
 
@@ -51,3 +51,21 @@ def test_report_on_captures_and_bvh(tmp_path: Path) -> None:
     assert "Motion quality" in report and "pop frames" in report
     if reference_file().is_file():
         assert "CMU 143_18" in saved["groups"] and (tmp_path / "rep" / "transitions.png").stat().st_size > 10000
+
+
+def test_the_fixed_scenes_that_popped_have_no_pop_and_a_seat_lift() -> None:
+    """Issue 12 on three of the report's fixed scenes (shipped weights, lock on): a stand-up with
+    contacts (the control signal used to vanish in 2 frames, head 36 m/s²), a start behind a box
+    armchair (a 100 degree corner in the approach, shoulders 30 m/s²) and a walk away that stops
+    (its cycle wrapped 0.95 -> 0, head 32 m/s²). No frame over the pop threshold (29.7 m/s²), no
+    body-core joint over 25; seated, the lock lifts a sinking body (heldout_006 6.2 -> 0.5 cm)."""
+    from model_export.evaluation.motion_report import SCENES, real_figures, synth_clips
+
+    picked = tuple(s for s in SCENES if s[0] in ("heldout_004", "heldout_005", "heldout_006"))
+    thr = real_figures()[1]
+    for c in synth_clips(True, scenes=picked):
+        q = clip_quality(c["joints"], c["fps"], c["height"], c["sdf"], c["events"], thr)
+        assert q["pop_frames"] == 0 and q["acc_peak_core"] < 25.0, (c["name"], q["acc_peak_core"])
+        assert q["stand_up_count"] == 1 and 0.3 <= q["stand_up_s"][0] <= 1.0, c["name"]
+        if c["name"].startswith("heldout_006"):
+            assert q["seat_sinking_cm"] < 1.0
