@@ -25,6 +25,9 @@ Every figure is computed by the same code on the synthesis and on the ground-tru
   even when the shifted palm reaches it), so `control_response_hold` gives the same slope from
   the frames where the unshifted palm holds its contact (within 5 cm): the shifted run's palm
   there minus the unshifted one's, averaged, projected on the shift (0 ignores, 1 follows);
+  `control_response_surface`: the same slope for a contact moved 10 cm along the chair's surface
+  (both tangents, both ways, projected back onto the surface, one hand at a time), where the
+  capture has contacts, rather than off an armrest, into a seat or into the air;
 - ContactNet: APD of 10 samples on each of 200 unseen chairs (held-out ranges) and the mean
   distance from each sample to the closest ground-truth contact pair of that seat, beside the
   same figure for each ground-truth pair against the seat's other pairs (leave one out: the floor
@@ -197,6 +200,62 @@ def hold_frames(palms: np.ndarray, contact: np.ndarray) -> np.ndarray | None:
     used for both runs, so a hand that ignores its contact scores exactly 0."""
     held = np.flatnonzero(np.linalg.norm(palms - contact, axis=-1) < HOLD_RADIUS)
     return held if len(held) >= HOLD_MIN_FRAMES else None
+
+
+def surface_normal(field: MeshField, p: np.ndarray, eps: float = 0.01) -> np.ndarray:
+    """Unit outward normal (3,) of the chair's surface near p: the field's central-difference gradient."""
+    offs = np.eye(3) * eps
+    g = (field.signed_distance(p + offs) - field.signed_distance(p - offs)) / (2 * eps)
+    return g / max(float(np.linalg.norm(g)), 1e-9)
+
+
+def onto_surface(field: MeshField, p: np.ndarray, steps: int = 3) -> np.ndarray:
+    """p moved onto the chair's surface (a few Newton steps along the field's gradient)."""
+    q = np.asarray(p, dtype=np.float64).copy()
+    for _ in range(steps):
+        q = q - surface_normal(field, q) * float(field.signed_distance(q))
+    return q
+
+
+def surface_shifts(field: MeshField, contact: np.ndarray, shift: float) -> list[np.ndarray]:
+    """Contacts moved `shift` along the surface from `contact` (both ways along its two tangents:
+    the horizontal one and the one across it), each projected back onto the surface; moves that
+    end less than half a shift away (off the end of a part) are dropped."""
+    n = surface_normal(field, contact)
+    t1 = np.cross(n, [0.0, 0.0, 1.0])
+    if np.linalg.norm(t1) < 0.3:                  # a top face (seat, armrest): along x and y
+        t1 = np.cross([0.0, 1.0, 0.0], n)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(n, t1)
+    out = []
+    for t in (t1, -t1, t2, -t2):
+        moved = onto_surface(field, contact + shift * t)
+        if np.linalg.norm(moved - contact) >= 0.5 * shift:
+            out.append(moved)
+    return out
+
+
+def control_response_surface(models: Models, test: list[dict[str, Any]], fields: dict[str, MeshField],
+                             scenes_used: int = 12, shift: float = CONTROL_SHIFT) -> dict[str, Any]:
+    """`control_response` for contacts moved along the chair's surface (`surface_shifts`), where
+    the capture has contacts, instead of along x, y, z (which moves a contact off an armrest, into a
+    seat or into the air above it). Each hand's contact moves on its own, the other hand's stays:
+    the slope of the closest approach's change along the actual move (0 ignores, 1 follows)."""
+    values: list[float] = []
+    with_contacts = [sc for sc in test if not np.isnan(sc["contacts"][:, 0]).all()][:scenes_used]
+    for sc in with_contacts:
+        field = fields[sc["chair"].chair_id]
+        base = palm_track(models, sc, field, sc["contacts"])
+        for h in np.flatnonzero(~np.isnan(sc["contacts"][:, 0])):
+            for target in surface_shifts(field, sc["contacts"][h], shift):
+                moved = sc["contacts"].copy()
+                moved[h] = target
+                shifted = palm_track(models, sc, field, moved)
+                delta = target - sc["contacts"][h]
+                gain = closest_approach(shifted[:, h], target) - closest_approach(base[:, h], target)
+                values.append(float(gain @ delta / (delta @ delta)))
+    return {"control_response_surface": float(np.mean(values)) if values else float("nan"),
+            "control_response_surface_moves": len(values)}
 
 
 def control_response(models: Models, test: list[dict[str, Any]], fields: dict[str, MeshField],
@@ -414,9 +473,12 @@ def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: 
                   "baseline_foot_skate_cms": _mean(base["rows"], "skate")})
         curves["baseline (NSM+Control)"] = np.concatenate([r["contact"] for r in base["rows"]])
     m.update(control_response(load_models(model_path), test, fields, response_scenes))
+    m.update(control_response_surface(load_models(model_path), test, fields, response_scenes))
     if base is not None:
         m.update({f"baseline_{k}": v for k, v in
                   control_response(load_models(baseline_path), test, fields, response_scenes).items()})
+        m.update({f"baseline_{k}": v for k, v in
+                  control_response_surface(load_models(baseline_path), test, fields, response_scenes).items()})
     m.update(contactnet_figures(load_models(model_path), seqs, contactnet_chairs, seed))
     m["motion_quality"] = motion_report.evaluate_section(ours["rows"])
     m["seconds"] = round(time.time() - t0, 1)
@@ -467,6 +529,11 @@ def report_md(m: dict[str, Any]) -> str:
         f"{m.get('control_response_hold', float('nan')):.2f}"
         + (f"; baseline {m['baseline_control_response_hold']:.2f}."
            if m.get("baseline_control_response_hold") is not None else "."), "",
+        f"Contacts moved {100 * CONTROL_SHIFT:.0f} cm along the chair's surface instead (both tangents, both ways, "
+        f"one hand at a time; {m.get('control_response_surface_moves', 0)} moves): "
+        f"{m.get('control_response_surface', float('nan')):.2f}"
+        + (f"; baseline {m['baseline_control_response_surface']:.2f}."
+           if m.get("baseline_control_response_surface") is not None else "."), "",
         "## Diversity (Table 3) and quality", "",
         "| | ours | ground truth | ratio |", "|---|---|---|---|",
         f"| APD approach | {m['apd_approach']:.3f} | {m['gt_apd_approach']:.3f} | "

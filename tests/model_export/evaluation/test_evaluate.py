@@ -93,6 +93,29 @@ def test_dense_ground_truth_pairs_lie_on_the_chosen_seat_and_are_reproducible() 
     assert (a[:, [2, 5]] >= chair.seat_top - 0.05).all()
 
 
+def test_surface_shifts_move_a_contact_along_the_chair_and_stay_on_it() -> None:
+    """control_response_surface's moves: from a contact on an armrest's top (normal up) and one on
+    the seat's front face (normal towards the sitter), 10 cm along the surface both ways and back
+    onto it, never into the chair or off into the air."""
+    from couch_addon.core.mesh_field import MeshField
+    from model_export.evaluation.evaluate import surface_normal, surface_shifts
+
+    chair = next(c for c in catalogue("heldout") if c.part_boxes("armrest_left"))
+    v, f, _ = chair.mesh()
+    field = MeshField(v, f)
+    (x, z), (y0, y1) = chair.armrest_top("left")
+    top = np.array([x, (y0 + y1) / 2, z])
+    assert surface_normal(field, top) @ [0, 0, 1] > 0.95
+    front = np.array([chair.sit_spots_x()[0], chair.seat_extent()[0, 1], chair.seat_top - 0.03])
+    assert surface_normal(field, front) @ [0, -1, 0] > 0.9
+    for contact in (top, front):
+        moves = surface_shifts(field, contact, 0.10)
+        assert len(moves) >= 2
+        for q in moves:
+            assert abs(field.signed_distance(q)) < 0.005
+            assert 0.05 <= np.linalg.norm(q - contact) <= 0.12
+
+
 def test_hold_frames_are_where_the_unshifted_palm_is_on_its_contact() -> None:
     palms = np.zeros((20, 3))
     palms[:, 0] = np.arange(20) / 10.0                    # passes x = 1.0 at frame 10
