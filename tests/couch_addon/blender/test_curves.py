@@ -120,7 +120,8 @@ def test_palms_and_feet_bound_on_a_real_bake(addon: Any) -> None:
     """A 16 s bake on the add-on's rig (an Euler elbow, an axis-angle knee) reduced per bone at 0.5 deg
     lets the palms and feet drift more than 5 mm (errors add up along the limbs); with the 5 mm palms &
     feet bound Blender's evaluated palms, ankles and toes stay within 5 mm of the full bake at every
-    frame, with fewer keys than the per-bone default (0.1 deg) and than 0.05 deg."""
+    frame, with fewer keys than 0.05 deg and about as many as the per-bone default (0.1 deg: within
+    10 %; since planted feet also may not slide, 19.5 % against 20.7 % of the keys on this motion)."""
     s = addon
     ready_scene(s, seconds=16.0)
     assert bpy.ops.couch.create_body() == {"FINISHED"}
@@ -150,7 +151,8 @@ def test_palms_and_feet_bound_on_a_real_bake(addon: Any) -> None:
     assert results["0.5 deg"][2] > 0.005                     # the per-bone bound alone: the ends drift
     kept, _, err, added = results["0.5 deg + 5 mm"]
     assert err <= 0.005 and added > 0
-    assert kept < results["0.1 deg (default)"][0] < results["0.05 deg"][0]
+    assert kept < results["0.05 deg"][0] and results["0.1 deg (default)"][0] < results["0.05 deg"][0]
+    assert kept < 1.1 * results["0.1 deg (default)"][0]
 
 
 def test_palms_and_feet_bound_on_a_mixamo_rig(addon: Any) -> None:
