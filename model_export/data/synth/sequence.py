@@ -15,6 +15,7 @@ from functools import lru_cache
 import numpy as np
 
 from couch_addon.core.labels import contact_labels
+from couch_addon.core.path import approach_path
 from couch_addon.core.procedural_chairs import Chair, catalogue, world_to_chair
 from couch_addon.core.skeleton import (
     JOINT_INDEX,
@@ -27,7 +28,6 @@ from couch_addon.core.skeleton import (
     smoothstep,
 )
 from model_export.data.capture_format import FPS, SEATED_STYLES
-from couch_addon.core.path import approach_path
 from model_export.data.synth.locomotion import (
     left_of,
     plan_footsteps,
