@@ -1,7 +1,7 @@
 """Train PoseNet over its own rollouts, so that following the control signal C is the lowest loss.
 
     python -m model_export.training.scheduled --capture data/capture --base couch_addon/weights/couch_models.npz \\
-        --out runs/rollout [--steps 45] [--windows 6000] [--sequences 450]
+        --out runs/rollout [--steps 45] [--windows 6000] [--sequences 450] [--controlnet-loop --steps 130]
 
 Teacher-forced, one frame ahead, C adds almost nothing (the pose's own velocity predicts the next
 palm to 0.35 cm), so PoseNet learned to ignore it. Here each sample is a run of `--steps`
@@ -21,6 +21,15 @@ palm target moves with it by the hand's phase: the contact is now only in C. A p
 in metres (`--pelvis-weight`) keeps the body on the seat: in the mean MSE a 6 cm hover cost
 almost nothing beside the palm term, and after the shifted-contact training the seated pelvis
 hovered 6.5 cm above the goal.
+
+ControlNet in the loop (`--controlnet-loop`, issue 11, session 6): given the recorded plan PoseNet
+follows a moved contact 0.82-0.93, but in the closed loop it got 0.38, because what it meets there
+is not the recorded plan: ControlNet replans every frame from PoseNet's own palm, with its own
+timing (its phases differ from the recording's), from an LSTM state built since the control
+switched on. `ControlLoopLoss` runs that loop in training: ControlNet (frozen) is warmed up from the
+frame the control switched on, windows start before a reach and run through the hold (130 frames
+= 3.7 s from 5-30 frames before the reach), C is what `rollout.posenet_input` makes of the plan, and
+the palm term follows ControlNet's timing (see the class).
 
 `--base` is a run folder (``posenet.final.pt`` + ``*.norm.npz``) or an exported model file; the
 export in OUT/couch_models.npz takes ControlNet and ContactNet from `--others` (a run folder or a
@@ -208,7 +217,8 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
               windows: int = 6000, sequences: int = 450, lr: float = 2e-4, batch: int = 32,
               palm_weight: float = 0.5, contact_oversample: float = 3.0, teacher_weight: float = 0.5,
               contact_shift: float = 0.12, pelvis_weight: float = 1.0, seed: int = 0, tiny: bool = False,
-              control: str = "couch", features: Path | None = None, log=print) -> Path:
+              control: str = "couch", features: Path | None = None, controlnet_loop: bool = False,
+              reach_before: tuple[int, int] = (5, 30), log=print) -> Path:
     """Fine-tune BASE's PoseNet on `windows` rollout windows; export OUT/couch_models.npz."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -236,6 +246,13 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     starts = window_starts(x, y, steps + 1)
     if not len(starts):
         raise SystemExit(f"no runs of {steps + 1} consecutive frames in {capture}")
+    on_frame = None
+    if controlnet_loop:
+        starts, on_at = reach_windows(consecutive(x, y), aux, starts, reach_before)
+        if not len(starts):
+            raise SystemExit(f"no window of {steps + 1} frames starts {reach_before} frames before a reach")
+        on_frame = np.zeros(len(x), np.int64)
+        on_frame[starts] = on_at
     has_contact = contact_windows(aux, starts, steps)
     weights = np.where(has_contact, contact_oversample, 1.0)
     weights /= weights.sum()
@@ -248,6 +265,12 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     keep_control_out_of_dropout(model)
     if control == "baseline":
         loss_fn = BaselineRolloutLoss(norm, steps, palm_weight, contact_shift, pelvis_weight=pelvis_weight)
+    elif controlnet_loop:
+        if "controlnet" not in base_models:
+            raise SystemExit(f"{base} holds no ControlNet to put in the loop")
+        loss_fn = ControlLoopLoss(norm, steps, palm_weight, base_models["controlnet"], contact_shift,
+                                  pelvis_weight=pelvis_weight)
+        loss_fn.on_frame = torch.from_numpy(on_frame)
     else:
         loss_fn = RolloutLoss(norm, steps, palm_weight, contact_shift, pelvis_weight=pelvis_weight)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
@@ -257,6 +280,8 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     log(f"{len(starts)} windows of {steps} frames ({has_contact.mean():.0%} with a contact), "
         f"{n_batches} batches of {batch}")
     history: dict[str, list[float]] = {"loss": [], "mse": [], "palm_cm": [], "pelvis_cm": [], "teacher": []}
+    if controlnet_loop:
+        history["hold_cm"] = []
     first = 0
     checkpoint = out / "posenet.rollout.pt"
     if checkpoint.exists():                      # resume where a stopped run left off
@@ -281,12 +306,16 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
         opt.step()
         sched.step()
         for k, v in (("loss", float(loss.detach())), ("mse", parts["mse"]), ("palm_cm", parts["palm_cm"]),
-                     ("pelvis_cm", parts["pelvis_cm"]), ("teacher", float(teacher.detach()))):
-            history[k].append(v)
+                     ("pelvis_cm", parts["pelvis_cm"]), ("teacher", float(teacher.detach())),
+                     ("hold_cm", parts.get("hold_cm", 0.0))):
+            if k in history:
+                history[k].append(v)
         if (step + 1) % 25 == 0 or step + 1 == n_batches:
             recent = {k: float(np.mean(v[-25:])) for k, v in history.items()}
             log(f"batch {step + 1}/{n_batches}: rollout {recent['loss']:.4f} (mse {recent['mse']:.4f}, palm "
-                f"{recent['palm_cm']:.2f} cm on contact frames, pelvis height {recent['pelvis_cm']:.2f} cm RMS), "
+                f"{recent['palm_cm']:.2f} cm on contact frames, "
+                + (f"{recent['hold_cm']:.2f} cm off the contact where ControlNet holds, " if controlnet_loop else "")
+                + f"pelvis height {recent['pelvis_cm']:.2f} cm RMS), "
                 f"teacher {recent['teacher']:.4f}, "
                 f"{time.time() - t0:.0f} s")
             tmp = checkpoint.with_suffix(".tmp")
@@ -301,10 +330,12 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
                 **{k: v for k, v in norm.items() if k.startswith("posenet/")}}
     summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
                "sequences": sequences, "palm_weight": palm_weight, "teacher_weight": teacher_weight,
-               "contact_shift": contact_shift, "pelvis_weight": pelvis_weight,
+               "contact_shift": contact_shift, "pelvis_weight": pelvis_weight, "controlnet_loop": controlnet_loop,
+               "reach_before": list(reach_before) if controlnet_loop else None,
                "seconds": round(time.time() - t0, 1), "control": control,
                "last_rollout_loss": float(np.mean(history["loss"][-25:])),
-               "last_palm_cm": float(np.mean(history["palm_cm"][-25:]))}
+               "last_palm_cm": float(np.mean(history["palm_cm"][-25:])),
+               "last_hold_cm": float(np.mean(history["hold_cm"][-25:])) if controlnet_loop else None}
     (out / "scheduled.summary.json").write_text(json.dumps(summary, indent=1))
     nets = {"controlnet": None, "contactnet": None} if control == "baseline" else \
         {n: other_models.get(n) for n in ("controlnet", "contactnet")}
@@ -332,6 +363,194 @@ class BaselineRolloutLoss(RolloutLoss):
         return torch.cat([line, flags], 1)
 
 
+# ---------------------------------------------------------------- ControlNet in the loop (issue 11)
+
+G_GOAL = F.POSENET_INPUT.slice("G").start + F.PIVOT * F.G_KEY      # the goal's xy relative to the root now
+HISTORY = -int(F.TRAJ_OFFSETS[0]) + 1    # frames of hand-phase history ControlNet's window reads (-30 .. 0)
+INPUT_CLIP = 4.0                         # the run time clips PoseNet's normalised input (`rollout.clip_to_data`)
+CONTROL_FADE_DIST = 0.25                 # m: C eases in over this much inside CONTROL_RADIUS (`rollout.control_weight`)
+
+
+def consecutive(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N,) whether sample i directly follows sample i-1 in its sequence (sample i's J input is
+    sample i-1's J target)."""
+    out = np.zeros(len(x), bool)
+    out[1:] = np.all(np.abs(y[:-1, J_OUT] - x[1:, J_IN]) < 1e-4, axis=1)
+    return out
+
+
+def reach_windows(follows: np.ndarray, aux: np.ndarray, starts: np.ndarray,
+                  before: tuple[int, int] = (5, 30)) -> tuple[np.ndarray, np.ndarray]:
+    """Windows that start `before` frames ahead of a reach (a hand's phase rising from 0 while its
+    control is on) and run on through the hold; with, per window, the frame where the control
+    switched on, from which ControlNet is warmed up as at run time. Only windows in `starts`
+    (runs of consecutive frames long enough). Returns (window starts, control-on frames)."""
+    active = aux[:, AUX_ACTIVE].any(1)
+    reach = aux[:, AUX_REACH].any(1) & active
+    ok = np.zeros(len(aux), bool)
+    ok[starts] = True
+    out_s, out_on = [], []
+    on_start = -1
+    for i in range(len(aux)):
+        if not active[i]:
+            on_start = -1
+            continue
+        if on_start < 0 or not follows[i]:
+            on_start = i
+        if reach[i] and i > on_start and not reach[i - 1]:
+            for s in range(i - before[1], i - before[0] + 1):
+                if s >= on_start and ok[s]:
+                    out_s.append(s)
+                    out_on.append(on_start)
+    return np.asarray(out_s, np.int64), np.asarray(out_on, np.int64)
+
+
+def hand_mask(on: torch.Tensor) -> torch.Tensor:
+    """(B, 56) C's mask from the active hands (B, 2): each hand's 21 positions and 7 phases."""
+    b, hands = len(on), on[:, :, None]
+    return torch.cat([hands.expand(b, 2, 21).reshape(b, 42), hands.expand(b, 2, KEYS).reshape(b, 14)], 1)
+
+
+class ControlLoopLoss(RolloutLoss):
+    """The rollout loss with ControlNet (frozen) in the loop, as `core/rollout.py` runs them: every
+    frame ControlNet plans C+ from the rollout's own palm and the (shifted) contact, its own phase
+    history and its previous plan, from an LSTM state warmed up since the control switched on;
+    PoseNet at frame i gets the plan made at frame i-1, masked, anchored on its own palm and eased
+    in by the distance to the goal, and its input is clipped to 4 sigma. Windows start before the
+    reach and run well into the hold (`reach_windows`), so the loss sees what the closed loop
+    meets: its own reach, a plan that replans from where its palm is, and long holds. The palm
+    target is the recorded palm moved by delta times the recorded phase (on the moved contact
+    while held)."""
+
+    def __init__(self, norm: dict[str, np.ndarray], steps: int, palm_weight: float, controlnet: torch.nn.Module,
+                 contact_shift: float = 0.0, shift_probability: float = 0.75, pelvis_weight: float = 0.0) -> None:
+        super().__init__(norm, steps, palm_weight, contact_shift, shift_probability, pelvis_weight)
+        self.controlnet = controlnet.eval().requires_grad_(False)
+        self.cn = {k: torch.from_numpy(norm[f"controlnet/{k}"]).float() for k in ("x_mean", "x_std", "y_mean", "y_std")}
+        self.on_frame: torch.Tensor | None = None     # per window start: where its control switched on
+
+    def controlnet_step(self, palm: torch.Tensor, contact: torch.Tensor, on: torch.Tensor, mem: dict) -> torch.Tensor:
+        """One ControlNet step (`rollout.controlnet_step`): palm, contact (B, 2, 3) in the root frame,
+        on (B, 2) active hands; mem holds the LSTM state, the phase history (B, HISTORY, 2) and the
+        previous plan (B, 56). Returns the masked plan C+ (B, 56) and updates mem."""
+        b = len(palm)
+        u = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
+        line = ((palm - contact) * on[..., None])[:, :, None, :] * u                  # (B, 2, 7, 3)
+        past = mem["history"][:, ::5]                                                  # offsets -30 .. 0
+        future = mem["plan"][:, 42:].reshape(b, 2, KEYS)[:, :, 1:]                    # offsets 5 .. 30
+        window = torch.cat([past.transpose(1, 2), future], 2) * on[..., None]          # (B, 2, 13)
+        x = torch.cat([line.reshape(b, 42), window.reshape(b, 26)], 1)
+        xn = ((x - self.cn["x_mean"]) / self.cn["x_std"])[:, None]
+        any_on = on.any(1)[None, :, None].float()
+        out, state = self.controlnet(xn, mem["state"])
+        state = tuple(s * any_on for s in state)            # zero until the control is on, as at run time
+        plan = out[:, 0] * self.cn["y_std"] + self.cn["y_mean"]
+        plan = plan * hand_mask(on)
+        any_b = on.any(1, keepdim=True).float()
+        mem["state"] = state
+        mem["plan"] = plan * any_b + mem["plan"] * (1 - any_b)
+        phase_now = plan[:, 42:].reshape(b, 2, KEYS)[:, :, 0].clamp(0, 1) * any_b
+        mem["history"] = torch.cat([mem["history"][:, 1:], phase_now[:, None]], 1)
+        mem["started"] = mem["started"] | on.any(1)
+        return plan
+
+    def posenet_control(self, plan: torch.Tensor, palm: torch.Tensor, contact: torch.Tensor, on: torch.Tensor,
+                        distance: torch.Tensor) -> torch.Tensor:
+        """C_i as `rollout.posenet_input` builds it from the previous plan: masked, key 0 anchored on
+        the palm now (later keys shifted by the same correction, fading out over the second), eased
+        in over CONTROL_FADE_DIST inside the control radius."""
+        b = len(plan)
+        keys = plan[:, :42].reshape(b, 2, KEYS, 3)
+        fade = torch.linspace(1.0, 0.0, KEYS)[None, None, :, None]
+        rel = palm - contact
+        keys = keys + ((rel - keys[:, :, 0]) * on[..., None])[:, :, None, :] * fade
+        c = torch.cat([keys.reshape(b, 42), plan[:, 42:]], 1) * hand_mask(on)
+        w = ((F.CONTROL_RADIUS - distance) / CONTROL_FADE_DIST).clamp(0, 1)
+        return c * torch.where(on.any(1), w, torch.ones_like(w))[:, None]
+
+    def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
+                 starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        if self.on_frame is None:
+            raise ValueError("set on_frame (starts -> control-on frame) before calling")
+        b = len(starts)
+        delta = self.contact_delta(b, gen)
+        draw = {"delta": delta}
+        on_from = self.on_frame[starts]
+        mem = {"state": None, "history": torch.zeros(b, HISTORY, 2), "plan": torch.zeros(b, F.CONTROL_SIZE),
+               "started": torch.zeros(b, dtype=torch.bool)}
+
+        def frame(idx: torch.Tensor, valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+            a = aux[idx]
+            on = a[:, AUX_ACTIVE] > 0.5
+            if valid is not None:
+                on = on & valid[:, None]
+            contact = a[:, 6:12].reshape(b, 2, 3) + delta * on[..., None]
+            return on.float(), contact
+
+        # Warm-up: ControlNet from the frame its control switched on to the window start, on the
+        # recorded palm (before the reach, where the shifted target is the recorded palm).
+        with torch.no_grad():
+            lead = int((starts - on_from).max())
+            for t in range(lead, 0, -1):
+                idx = (starts - t).clamp(min=0)
+                on, contact = frame(idx, idx >= on_from)
+                j_rec = xn[idx, J_IN] * self.xs[J_IN] + self.xm[J_IN]
+                self.controlnet_step(palms(j_rec, aux[idx, :6]), contact, on, mem)
+        mem["plan"] = mem["plan"].detach()
+        x = xn[starts].clone()
+        j_fed = x[:, J_IN] * self.xs[J_IN] + self.xm[J_IN]
+        mse_sum = palm_sum = pelvis_sum = torch.zeros(())
+        palm_err: list[float] = []
+        hold_err: list[float] = []
+        for k in range(self.steps):
+            idx = starts + k
+            on, contact = frame(idx)
+            palm = palms(j_fed, aux[idx, :6])
+            previous = mem["plan"]
+            had_plan = mem["started"].clone()
+            plan = self.controlnet_step(palm, contact, on, mem)
+            use = torch.where(had_plan[:, None], previous, plan)
+            goal = slice(G_GOAL, G_GOAL + 2)
+            distance = (xn[idx, goal] * self.xs[goal] + self.xm[goal]).norm(dim=-1)
+            c = self.posenet_control(use, palm, contact, on, distance)
+            x[:, C_IN] = (c - self.xm[C_IN]) / self.xs[C_IN]
+            pred = model(x.clamp(-INPUT_CLIP, INPUT_CLIP))
+            mse_sum = mse_sum + torch.nn.functional.mse_loss(pred, yn[idx])
+            j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
+            a = aux[idx + 1]
+            # The palm term follows ControlNet's plan where it and the recording disagree on timing:
+            # the recorded (shifted) palm on recorded reach/hold frames where ControlNet has the hand
+            # on, and the moved contact itself wherever ControlNet holds it (its phase for frame i+1).
+            cn_phase = plan[:, 42:].reshape(b, 2, KEYS)[:, :, 0].detach() * on
+            reach = a[:, AUX_REACH] * (cn_phase > 0.05)
+            held = (cn_phase > 0.8).float()
+            palm_next = palms(j_pred, a[:, :6])
+            target = palms(j_rec, a[:, :6]) + self.palm_shift(a, draw)
+            d = (palm_next - target).norm(dim=-1)
+            d_hold = (palm_next - a[:, 6:12].reshape(b, 2, 3) - delta * on[..., None]).norm(dim=-1)
+            palm_sum = palm_sum + ((d / PALM_SCALE) ** 2 * reach).sum() / reach.sum().clamp(min=1.0) \
+                + ((d_hold / PALM_SCALE) ** 2 * held).sum() / held.sum().clamp(min=1.0)
+            palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
+            hold_err.append((d_hold * held).sum().item() / max(held.sum().item(), 1.0))
+            pelvis_sum = pelvis_sum + (((j_pred[:, 2] - j_rec[:, 2]) / PALM_SCALE) ** 2).mean()
+            if k + 1 == self.steps:
+                break
+            jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
+            low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
+            phase = (yn[idx, PHI_OUT] * self.ys[PHI_OUT] + self.ym[PHI_OUT]).clamp(0, 1)
+            sitting = (xn[idx + 1, SIT_LABEL] * self.xs[SIT_LABEL] + self.xm[SIT_LABEL]) > 0.5
+            weight = torch.where(sitting, 1.0 - phase, 1.0)
+            shift = (low_rec - jj[:, list(FEET), 2].min(1).values.detach()) * weight
+            j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
+            x = xn[idx + 1].clone()
+            x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
+        loss = (mse_sum + self.palm_weight * palm_sum + self.pelvis_weight * pelvis_sum) / self.steps
+        return loss, {"mse": mse_sum.item() / self.steps, "palm_cm": 100 * float(np.mean(palm_err)),
+                      "hold_cm": 100 * float(np.mean(hold_err)),
+                      "pelvis_cm": 100 * PALM_SCALE * float(np.sqrt(pelvis_sum.item() / self.steps))}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model_export.training.scheduled", description=__doc__.splitlines()[0])
     ap.add_argument("--capture", required=True)
@@ -350,6 +569,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="weight of the pelvis-height term (in metres, scaled as the palm's)")
     ap.add_argument("--control", choices=("couch", "baseline"), default="couch")
     ap.add_argument("--features", default=None, help="a stride-1 features.npz to reuse (model_export.training.dataset)")
+    ap.add_argument("--controlnet-loop", action="store_true",
+                    help="ControlNet (frozen) plans C every frame from the rollout's own state; windows start "
+                         "before a reach (see --reach-before) and run --steps frames through the hold")
+    ap.add_argument("--reach-before", type=int, nargs=2, default=(5, 30), metavar=("MIN", "MAX"),
+                    help="with --controlnet-loop: windows start this many frames before the reach")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     ap.add_argument("--tiny", action="store_true", help="the base run was trained with --tiny")
     args = ap.parse_args(argv)
@@ -359,7 +583,8 @@ def main(argv: list[str] | None = None) -> int:
                      others=Path(args.others) if args.others else None, steps=args.steps, windows=args.windows,
                      sequences=args.sequences, lr=args.lr, batch=args.batch, palm_weight=args.palm_weight,
                      contact_shift=args.contact_shift, pelvis_weight=args.pelvis_weight,
-                     tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None)
+                     tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None,
+                     controlnet_loop=args.controlnet_loop, reach_before=tuple(args.reach_before))
     print(f"exported {path}")
     return 0
 
