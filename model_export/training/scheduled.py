@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from couch_addon.core import features as F
-from couch_addon.core.skeleton import JOINT_INDEX
+from couch_addon.core.skeleton import JOINT_INDEX, PARENTS
 from model_export.training.dataset import build
 from model_export.training.export import export_models, load_networks
 
@@ -405,6 +405,27 @@ def reach_windows(follows: np.ndarray, aux: np.ndarray, starts: np.ndarray,
     return np.asarray(out_s, np.int64), np.asarray(out_on, np.int64)
 
 
+def fk_positions(j: torch.Tensor, bones_from: torch.Tensor) -> torch.Tensor:
+    """(B, 22, 3) joint positions in the root frame by FK of J's own rotations (B, 264), the pelvis
+    on the root at J's height, as `rollout.apply_output` poses the body; the bones (each child's
+    offset in its parent's frame) from a recorded J of the same body (`bones_from`, exact FK)."""
+    jj, jr = j.reshape(len(j), F.NUM_JOINTS, 12), bones_from.reshape(len(j), F.NUM_JOINTS, 12)
+    rot, rot_rec = sixd_to_matrix(jj[..., 3:9]), sixd_to_matrix(jr[..., 3:9])
+    pos = [torch.cat([torch.zeros_like(jj[:, 0, :2]), jj[:, 0, 2:3]], 1)]
+    for k in range(1, F.NUM_JOINTS):
+        parent = int(PARENTS[k])
+        bone = (rot_rec[:, parent].transpose(1, 2) @ (jr[:, k, :3] - jr[:, parent, :3])[..., None])[..., 0]
+        pos.append(pos[parent] + (rot[:, parent] @ bone[..., None])[..., 0])
+    return torch.stack(pos, 1)
+
+
+def fk_palms(j: torch.Tensor, pos: torch.Tensor, hand_offsets: torch.Tensor) -> torch.Tensor:
+    """(B, 2, 3) the palms of FK positions `pos` (B, 22, 3) and J's wrist rotations (`palms` on FK)."""
+    jj = j.reshape(len(j), F.NUM_JOINTS, 12)[:, list(WRISTS)]
+    rot = sixd_to_matrix(jj[..., 3:9])
+    return pos[:, list(WRISTS)] + (rot @ hand_offsets.reshape(-1, 2, 3, 1))[..., 0]
+
+
 def hand_mask(on: torch.Tensor) -> torch.Tensor:
     """(B, 56) C's mask from the active hands (B, 2): each hand's 21 positions and 7 phases."""
     b, hands = len(on), on[:, :, None]
@@ -428,6 +449,7 @@ class ControlLoopLoss(RolloutLoss):
         self.controlnet = controlnet.eval().requires_grad_(False)
         self.cn = {k: torch.from_numpy(norm[f"controlnet/{k}"]).float() for k in ("x_mean", "x_std", "y_mean", "y_std")}
         self.on_frame: torch.Tensor | None = None     # per window start: where its control switched on
+        self.record: list[tuple[torch.Tensor, ...]] | None = None   # set to a list: per frame (palm, phase, delta)
 
     def controlnet_step(self, palm: torch.Tensor, contact: torch.Tensor, on: torch.Tensor, mem: dict) -> torch.Tensor:
         """One ControlNet step (`rollout.controlnet_step`): palm, contact (B, 2, 3) in the root frame,
@@ -469,11 +491,13 @@ class ControlLoopLoss(RolloutLoss):
         return c * torch.where(on.any(1), w, torch.ones_like(w))[:, None]
 
     def __call__(self, model: torch.nn.Module, xn: torch.Tensor, yn: torch.Tensor, aux: torch.Tensor,
-                 starts: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+                 starts: torch.Tensor, gen: torch.Generator, delta: torch.Tensor | None = None,
+                 ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss over windows from `starts`; `delta` (B, 2, 3) fixes the contacts' shift (else drawn)."""
         if self.on_frame is None:
             raise ValueError("set on_frame (starts -> control-on frame) before calling")
         b = len(starts)
-        delta = self.contact_delta(b, gen)
+        delta = self.contact_delta(b, gen) if delta is None else delta
         draw = {"delta": delta}
         on_from = self.on_frame[starts]
         mem = {"state": None, "history": torch.zeros(b, HISTORY, 2), "plan": torch.zeros(b, F.CONTROL_SIZE),
@@ -499,13 +523,13 @@ class ControlLoopLoss(RolloutLoss):
         mem["plan"] = mem["plan"].detach()
         x = xn[starts].clone()
         j_fed = x[:, J_IN] * self.xs[J_IN] + self.xm[J_IN]
+        palm = palms(j_fed, aux[starts, :6])              # recorded: FK and J agree
         mse_sum = palm_sum = pelvis_sum = torch.zeros(())
         palm_err: list[float] = []
         hold_err: list[float] = []
         for k in range(self.steps):
             idx = starts + k
             on, contact = frame(idx)
-            palm = palms(j_fed, aux[idx, :6])
             previous = mem["plan"]
             had_plan = mem["started"].clone()
             plan = self.controlnet_step(palm, contact, on, mem)
@@ -519,13 +543,24 @@ class ControlLoopLoss(RolloutLoss):
             j_pred = pred[:, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
             j_rec = yn[idx, J_OUT] * self.ys[J_OUT] + self.ym[J_OUT]
             a = aux[idx + 1]
+            # The body as the run time poses it (`rollout.apply_output`): FK of the predicted
+            # rotations, the pelvis on the root, grounded (standing: the lower foot on the floor,
+            # handed over to the seat by the sit phase). Its palm is what is shown, measured and fed
+            # to ControlNet; the palm of J's positions lay 6-7 cm from it on the shipped weights.
+            pos = fk_positions(j_pred, j_rec)
+            low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
+            phase = (yn[idx, PHI_OUT] * self.ys[PHI_OUT] + self.ym[PHI_OUT]).clamp(0, 1)
+            sitting = (xn[idx + 1, SIT_LABEL] * self.xs[SIT_LABEL] + self.xm[SIT_LABEL]) > 0.5
+            weight = torch.where(sitting, 1.0 - phase, 1.0)
+            shift = (low_rec - pos[:, list(FEET), 2].min(1).values.detach()) * weight
+            lift = torch.stack([torch.zeros_like(shift), torch.zeros_like(shift), shift], 1)[:, None]
+            palm_next = fk_palms(j_pred, pos, a[:, :6]) + lift
             # The palm term follows ControlNet's plan where it and the recording disagree on timing:
             # the recorded (shifted) palm on recorded reach/hold frames where ControlNet has the hand
             # on, and the moved contact itself wherever ControlNet holds it (its phase for frame i+1).
             cn_phase = plan[:, 42:].reshape(b, 2, KEYS)[:, :, 0].detach() * on
             reach = a[:, AUX_REACH] * (cn_phase > 0.05)
             held = (cn_phase > 0.8).float()
-            palm_next = palms(j_pred, a[:, :6])
             target = palms(j_rec, a[:, :6]) + self.palm_shift(a, draw)
             d = (palm_next - target).norm(dim=-1)
             d_hold = (palm_next - a[:, 6:12].reshape(b, 2, 3) - delta * on[..., None]).norm(dim=-1)
@@ -533,16 +568,18 @@ class ControlLoopLoss(RolloutLoss):
                 + ((d_hold / PALM_SCALE) ** 2 * held).sum() / held.sum().clamp(min=1.0)
             palm_err.append((d * reach).sum().item() / max(reach.sum().item(), 1.0))
             hold_err.append((d_hold * held).sum().item() / max(held.sum().item(), 1.0))
+            if self.record is not None:
+                self.record.append((palm_next.detach(), cn_phase, delta, j_pred.detach(), j_rec))
             pelvis_sum = pelvis_sum + (((j_pred[:, 2] - j_rec[:, 2]) / PALM_SCALE) ** 2).mean()
             if k + 1 == self.steps:
                 break
+            # J fed back as the run time feeds it: the network's own, pelvis on the root, grounded.
             jj = j_pred.reshape(b, F.NUM_JOINTS, 12)
-            low_rec = j_rec.reshape(b, F.NUM_JOINTS, 12)[:, list(FEET), 2].min(1).values
-            phase = (yn[idx, PHI_OUT] * self.ys[PHI_OUT] + self.ym[PHI_OUT]).clamp(0, 1)
-            sitting = (xn[idx + 1, SIT_LABEL] * self.xs[SIT_LABEL] + self.xm[SIT_LABEL]) > 0.5
-            weight = torch.where(sitting, 1.0 - phase, 1.0)
-            shift = (low_rec - jj[:, list(FEET), 2].min(1).values.detach()) * weight
-            j_fed = torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1).reshape(b, -1)
+            pelvis_xy = torch.ones(F.NUM_JOINTS, 12)
+            pelvis_xy[0, :2] = 0.0
+            j_fed = (torch.cat([jj[..., :2], jj[..., 2:3] + shift[:, None, None], jj[..., 3:]], -1)
+                     * pelvis_xy).reshape(b, -1)
+            palm = palm_next
             x = xn[idx + 1].clone()
             x[:, J_IN] = (j_fed - self.xm[J_IN]) / self.xs[J_IN]
         loss = (mse_sum + self.palm_weight * palm_sum + self.pelvis_weight * pelvis_sum) / self.steps

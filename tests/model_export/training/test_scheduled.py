@@ -82,3 +82,26 @@ def test_reach_windows_start_before_the_reach_after_the_control_is_on() -> None:
     follows[20] = False                      # a new sequence at frame 20: its control is on from 20
     starts, on = S.reach_windows(follows, aux, np.arange(0, 40), (5, 25))
     assert starts.min() == 20 and (on == 20).all()
+
+
+def test_fk_of_the_networks_rotations_poses_the_body_as_the_run_time() -> None:
+    """Bones from one recorded pose, rotations of another: `fk_positions` gives the other pose's
+    joints (the pelvis on the root), and `fk_palms` its palms, as the rollout's FK of the same body."""
+    from couch_addon.core.skeleton import forward_kinematics, make_body, rot_x
+
+    body = make_body(1.8)
+    rng = np.random.default_rng(3)
+    blocks, palms_world = [], []
+    for _ in range(2):
+        local = np.stack([rot_z(rng.normal(0, 0.3)) @ rot_x(rng.normal(0, 0.3)) for _ in range(24)])
+        glob, joints = forward_kinematics(local, np.array([0.2, 0.1, 0.9]), body.offsets)
+        root, yaw = F.root_frames(joints[None, 0], glob[None, 0])
+        blocks.append(F.joint_block(joints[None], glob[None, :22], root, yaw, joints[None])[0])
+        palms_world.append(F.to_root(joints[None, [22, 23]], root, yaw)[0])
+    j1, j2 = (torch.tensor(b[None], dtype=torch.float32) for b in blocks)
+    pos = S.fk_positions(j2, j1)
+    np.testing.assert_allclose(pos[0].numpy(), blocks[1].reshape(22, 12)[:, :3], atol=1e-5)
+    offsets = torch.tensor(body.offsets[[22, 23]].reshape(1, 6), dtype=torch.float32)
+    np.testing.assert_allclose(S.fk_palms(j2, pos, offsets)[0].numpy(), palms_world[1], atol=1e-5)
+    # The palm of J's own positions is the same here (recorded J is FK); PoseNet's is not.
+    assert np.abs(blocks[0].reshape(22, 12)[:, :3] - blocks[1].reshape(22, 12)[:, :3]).max() > 0.05
