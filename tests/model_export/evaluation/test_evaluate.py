@@ -40,8 +40,10 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
                 "control_response", "control_response_hold", "lock_added_lean_deg_max"):
         assert key in saved, key
     assert saved["sequences"] == 3 and saved["baseline_contact_distance_cm"] is None
-    # Locked palms rest a palm radius (2.2-2.7 cm for these bodies) above their contacts.
-    assert m["contact_distance_cm_locked"] < 3.5 and m["contact_distance_cm_locked"] < m["contact_distance_cm"]
+    # Locked palms rest a palm radius (2.2-2.7 cm for these bodies) above their contacts. The raw
+    # palms are not compared: the capture puts the palm on the contact point itself, and since the
+    # ControlNet-in-the-loop PoseNet (issue 11, session 6) they get closer than the lock's radius.
+    assert 1.5 < m["contact_distance_cm_locked"] < 3.5 and m["contact_distance_cm"] > 0
     quality = m["motion_quality"]["groups"]
     assert quality["ours + lock"]["min_elbow_flexion_deg"][0] >= 10.0
     assert "Motion quality" in (tmp_path / "report.md").read_text()
