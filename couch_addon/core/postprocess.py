@@ -388,7 +388,9 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
         targets_f, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         if sdf is not None:
             targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
-        targets_f = _keep_feet_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        standing = None if seated is None else np.asarray(seated) < 1e-4
+        targets_f = _keep_feet_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2],
+                                     standing)
         targets_f, fw = _swing_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         for f, leg in enumerate(LEGS):
             on = fw[:, f] > 1e-4
@@ -420,7 +422,7 @@ FEET_SHIFT_MAX = 0.05          # m: a pin is moved at most this far to uncross t
 
 
 def _keep_feet_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
-                     foot_z: float) -> np.ndarray:
+                     foot_z: float, standing: np.ndarray | None = None) -> np.ndarray:
     """Foot targets (T, 2, 3) moved sideways so a pinned foot stays on its own side of the other
     one in the hips' heading frame (turning on the spot, the hips swing over a pinned foot and the
     feet cross). Each pin moves once, by its worst overlap, for its whole stretch, so the foot
@@ -428,11 +430,14 @@ def _keep_feet_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarra
     long pin further displaces the whole stretch, and releasing it lets the networks' foot slide:
     measured both ways on the fixed scenes, both worse). Only frames with both feet near the
     floor count (a raised, crossed leg is a pose), and only while the body moves (turning, as
-    REPLANT_PELVIS_SPEED): a still, seated pose never moves a pin it shares with the approach."""
+    REPLANT_PELVIS_SPEED), and, given `standing` (T,) bool, only before the sit-down: a seated
+    pose (a style, the seat lift settling the hips) never moves a pin it shares with the approach."""
     out = targets.copy()
     feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
     heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]     # ankle = ball - heel
     moving = np.linalg.norm(np.gradient(joints[:, 0], axis=0), axis=-1) * 30.0 > REPLANT_PELVIS_SPEED
+    if standing is not None:
+        moving &= np.asarray(standing, bool)
     for _ in range(2):
         held = np.where((weights > 1e-4)[..., None], out, feet)
         low = (held[..., 2] < foot_z + SWING_LOW).all(1) & moving

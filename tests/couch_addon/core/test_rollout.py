@@ -142,10 +142,15 @@ def test_seated_styles_change_only_the_seated_pose(models, chair_scene) -> None:
     yaw = float(yaw_of_direction(goal[:2] - start))
     runs = {s: synthesize(models, body, scene, start, yaw, seconds=9.0, style=s)
             for s in ("network", "idle", "lean_back", "chin_on_hand")}
-    seated = int(runs["idle"].events[1])
+    sit_start, seated = int(runs["idle"].events[0]), int(runs["idle"].events[1])
     for s, m in runs.items():
-        assert np.allclose(m.joints[:seated, 0], runs["network"].joints[:seated, 0]), s   # same approach
-        assert np.allclose(m.joints[:seated - 30], runs["network"].joints[:seated - 30]), s
+        # The same approach (walk, turn, backing up): the style's seated feet no longer move the foot
+        # pins the lock shares with the approach (they did, by up to 1.9 cm at a knee).
+        assert np.allclose(m.joints[:sit_start], runs["network"].joints[:sit_start]), s
+        # During the sit-down only the seat lift differs (it reads the styled thighs and eases in
+        # ahead of them): the pelvis on the same track, at most a few millimetres higher or lower.
+        pel, ref = m.joints[:seated, 0], runs["network"].joints[:seated, 0]
+        assert np.allclose(pel[:, :2], ref[:, :2]) and np.abs(pel[:, 2] - ref[:, 2]).max() < 0.005, s
         assert abs(m.joints[-1, 0, 2] - goal[2]) < 0.06, s                                # still seated
     last = {s: m.joints[-1] for s, m in runs.items()}
     # Leaning back brings the neck back (towards the backrest: +Y in the chair frame), chin on
