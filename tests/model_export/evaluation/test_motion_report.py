@@ -83,8 +83,8 @@ def test_the_fixed_scenes_that_popped_have_no_pop_and_a_seat_lift() -> None:
 def test_the_walk_round_the_box_armchair_has_no_pop() -> None:
     """heldout_005 (a start behind a box armchair), lock on: no frame over the pop threshold on the
     whole clip. Fails with the shipped PoseNet; fix it where it comes from (the network's crouch
-    beside the armrest; check whether the floor grounding's lower-foot switch makes the jump) and drop the
-    xfail."""
+    beside the armrest: the grounded left foot stays on the floor through it, so the jump is PoseNet's own
+    pose, not the grounding) and drop the xfail."""
     from model_export.evaluation.motion_report import SCENES, real_figures, synth_clips
 
     thr = real_figures()[1]
