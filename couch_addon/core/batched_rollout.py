@@ -94,7 +94,7 @@ class _Tracks:
     def of_goal(tracks: list[Track], length: int) -> np.ndarray:
         """(N, length, 3) each track's `control_goal`, padded with its last frame."""
         return np.stack([np.concatenate([g, np.repeat(g[-1:], length - len(g), 0)])
-                         for g in (t.control_goal() for t in tracks)])
+                         for g in (t.control_goal for t in tracks)])
 
     @classmethod
     def of(cls, tracks: list[Track], pad: int) -> _Tracks:

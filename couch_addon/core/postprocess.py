@@ -356,10 +356,10 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     `sdf`, the body is first raised out of the seat (`seat_lift`, on the pose before the pins), the
     pins then solved on it. One round: the feet staying on the floor turn the thighs down as the
     hips rise, and lifting again for the thighs diverged (8-12 cm, measured on the fixed scenes)."""
-    if seated is not None and sdf is not None:
-        _, joints = forward_kinematics(local_rot, pelvis, body.offsets)
-        pelvis = pelvis + np.outer(seat_lift(joints, body.height, sdf, seated), [0.0, 0.0, 1.0])
     glob, joints = forward_kinematics(local_rot, pelvis, body.offsets)
+    if seated is not None and sdf is not None:
+        lift = np.outer(seat_lift(joints, body.height, sdf, seated), [0.0, 0.0, 1.0])
+        pelvis, joints = pelvis + lift, joints + lift[:, None]          # a raised pelvis raises every joint
     glob = glob.copy()
     targets = palm_targets(contacts, body.height, sdf)
     if (weights > 1e-4).any():

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -98,6 +99,7 @@ class Track:
     def __len__(self) -> int:
         return len(self.xy)
 
+    @cached_property
     def control_goal(self) -> np.ndarray:
         """(T, 3) the goal ControlNet's reach is measured from: the seat, also after the stand-up
         starts (the track's goal then leaves for the walk's end, 3 m in GOAL_BLEND frames, and
@@ -248,7 +250,7 @@ def standing_state(body: Body, start: np.ndarray, yaw: float) -> State:
 def control_active(i: int, st: State, scene: Scene, track: Track) -> np.ndarray:
     """(2,) which hands ControlNet drives at frame i: a contact, near the seat goal, before standing
     up (and over the CONTROL_FADE frames the signal eases out, `control_weight`)."""
-    near = np.linalg.norm((track.control_goal()[i] - st.root)[:2]) < F.CONTROL_RADIUS
+    near = np.linalg.norm((track.control_goal[i] - st.root)[:2]) < F.CONTROL_RADIUS
     seat_goal = track.stand_start is None or i < track.stand_start + CONTROL_FADE
     return ~np.isnan(scene.contacts[:, 0]) & near & seat_goal
 
@@ -281,7 +283,7 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         control = control if control is not None else np.zeros(F.CONTROL_SIZE)
         control = _anchor_control(_mask_control(control, active), st, scene, active)
         if active.any():
-            dist = float(np.linalg.norm((track.control_goal()[i] - st.root)[:2]))
+            dist = float(np.linalg.norm((track.control_goal[i] - st.root)[:2]))
             stand = -1 if track.stand_start is None else track.stand_start
             control = np.asarray(control, np.float64) * float(control_weight(i, dist, stand))
     cub, cyl = sensors.sense(scene.field, scene.bounds, scene.chair_pose, st.root, st.yaw)

@@ -53,6 +53,7 @@ import numpy as np
 
 from couch_addon.core import features as F
 from couch_addon.core import metrics
+from couch_addon.core.contact_density import project_to_surface
 from couch_addon.core.labels import FOOT_HEIGHT_MARGIN
 from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.nets import Models, load_models
@@ -209,14 +210,6 @@ def surface_normal(field: MeshField, p: np.ndarray, eps: float = 0.01) -> np.nda
     return g / max(float(np.linalg.norm(g)), 1e-9)
 
 
-def onto_surface(field: MeshField, p: np.ndarray, steps: int = 3) -> np.ndarray:
-    """p moved onto the chair's surface (a few Newton steps along the field's gradient)."""
-    q = np.asarray(p, dtype=np.float64).copy()
-    for _ in range(steps):
-        q = q - surface_normal(field, q) * float(field.signed_distance(q))
-    return q
-
-
 def surface_shifts(field: MeshField, contact: np.ndarray, shift: float) -> list[np.ndarray]:
     """Contacts moved `shift` along the surface from `contact` (both ways along its two tangents:
     the horizontal one and the one across it), each projected back onto the surface; moves that
@@ -229,7 +222,7 @@ def surface_shifts(field: MeshField, contact: np.ndarray, shift: float) -> list[
     t2 = np.cross(n, t1)
     out = []
     for t in (t1, -t1, t2, -t2):
-        moved = onto_surface(field, contact + shift * t)
+        moved = project_to_surface((contact + shift * t)[None], field.signed_distance, eps=0.01)[0]
         if np.linalg.norm(moved - contact) >= 0.5 * shift:
             out.append(moved)
     return out
