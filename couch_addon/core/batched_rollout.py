@@ -49,6 +49,7 @@ from .skeleton import (
     rot_z,
     sixd_to_matrix,
 )
+from .threads import one_blas_thread
 
 _T = TypeVar("_T")
 _HANDS = slice(JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"] + 1)     # the palms, 22 and 23
@@ -117,6 +118,7 @@ def _sensor_groups(scenes: list[Scene]) -> list[list[int]]:
     return list(groups.values())
 
 
+@one_blas_thread
 def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequence[Scene],
                   starts: np.ndarray | Sequence[np.ndarray], yaws: float | Sequence[float],
                   frames: int | Sequence[int], stand_up: bool | Sequence[bool] = False,

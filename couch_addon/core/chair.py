@@ -37,6 +37,7 @@ import numpy as np
 from .mesh_field import MeshField
 from .procedural_chairs import chair_to_world, world_to_chair
 from .skeleton import PELVIS_SEAT_CLEARANCE_FRACTION, Body, yaw_of_direction
+from .threads import one_blas_thread
 
 CELL = 0.02                      # m, raster of the seat search
 FLAT_DEGREES = 15.0              # faces this close to horizontal can be a seat
@@ -302,6 +303,7 @@ def _find_seats(tri: np.ndarray, area: np.ndarray, normal: np.ndarray, samples: 
     return seats, highest
 
 
+@one_blas_thread
 def estimate_chair(vertices: np.ndarray, faces: np.ndarray) -> ChairEstimate:
     """Estimate the canonical frame of a chair mesh given in world coordinates (Z up, metres):
     vertices (N, 3), triangle faces (M, 3). Raises ChairError subclasses with messages for the user."""

@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from . import mesh_field_build as B
+from .threads import blas_limit
 
 GRID_SPACING = 0.02   # m between MeshField grid nodes
 GRID_PAD = 0.25       # m of grid around the mesh's bounds; must be >= sensors.CYLINDER_STEP (see occupancy)
@@ -82,7 +83,8 @@ class MeshField:
         self.grid_origin: np.ndarray | None = None
         if build_grid:
             t0 = time.perf_counter()
-            self._build_grid()
+            with blas_limit():
+                self._build_grid()
             self.build_seconds = time.perf_counter() - t0
 
     @classmethod

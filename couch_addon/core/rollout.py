@@ -39,6 +39,7 @@ from .skeleton import (
     smoothstep,
 )
 from .styles import apply_style, load_style_offsets, style_weights
+from .threads import one_blas_thread
 
 WINDOW = 61            # frames -30..30 around the pivot (index 30)
 PIVOT_FRAME = 30
@@ -599,6 +600,7 @@ def synthesize(models: Models, body: Body, scene: Scene, start: np.ndarray, star
     return finish_motion(out, body, scene, frames, contact_lock, style)
 
 
+@one_blas_thread
 def finish_motion(out: dict[str, np.ndarray], body: Body, scene: Scene, frames: int, contact_lock: bool,
                   style: str) -> Motion:
     """A rollout's output as a Motion: the seated style layered on, then the contact lock (the same
@@ -625,6 +627,7 @@ def finish_motion(out: dict[str, np.ndarray], body: Body, scene: Scene, frames: 
                   scene.contacts.copy(), out["events"])
 
 
+@one_blas_thread
 def sample_contacts(models: Models, field: MeshField, chair_pose: np.ndarray, n: int = 1, seed: int = 0,
                     bounds: np.ndarray | None = None, seat: np.ndarray | None = None) -> np.ndarray:
     """ContactNet proposals for the seat at `seat` (the world sit target; default: the chair

@@ -2,7 +2,7 @@
 
 The zip holds, at its root, ``blender_manifest.toml`` and the add-on package (the contents of
 ``couch_addon/``: ``__init__.py``, ``core/``, ``blender/``, ``weights/``), plus ``wheels/`` with the
-bundled trimesh and xatlas wheels for every platform the manifest lists. numpy comes from Blender and is
+bundled trimesh, xatlas and threadpoolctl wheels for every platform the manifest lists. numpy comes from Blender and is
 never bundled.
 
 * The repository's ``blender_manifest.toml`` holds no generated entries; the zip's copy is that file with
@@ -37,7 +37,7 @@ PACKAGE_DIR = ROOT / "couch_addon"
 MANIFEST = ROOT / "blender_manifest.toml"
 PYPROJECT = ROOT / "pyproject.toml"
 
-BUNDLED = ("trimesh", "xatlas")
+BUNDLED = ("trimesh", "xatlas", "threadpoolctl")
 # The Pythons wheels are bundled for: Blender 4.4 to 5.0 embed 3.11, Blender 5.1 embeds 3.13. Blender
 # installs the wheels of its own Python from the zip (and refuses an extension with none for it).
 PYTHON_VERSIONS = ("3.11", "3.13")

@@ -64,10 +64,6 @@ def test_full_bake_palms_pelvis_feet(addon: Any, kind: str) -> None:
     assert m["feet_speed"] < 0.02, m
 
 
-@pytest.mark.xfail(strict=False, reason="measured 2.7-3.2 s CPU (5.3-6.5 s wall on the loaded test machine): "
-                   "0.6 s estimate, 2.6 s building the distance field of the ~2,400 clustered triangles "
-                   "(mesh_field_build.grid_distances), whatever the input density: at the 3 s target, not "
-                   "reliably under it")
 def test_a_100k_triangle_chair_is_ready_in_3_seconds(addon: Any) -> None:
     """A catalogue chair subdivided (simple, no smoothing) to just over 100,000 triangles: Estimate chair
     and the distance field the bake builds take at most 3 s together."""

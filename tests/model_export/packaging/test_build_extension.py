@@ -158,10 +158,11 @@ def test_zip_manifest_is_the_repo_manifest_plus_the_bundled_wheels(built: tuple[
     assert {w.removeprefix("./") for w in wheels} == in_zip
     names = [Path(w).name for w in wheels]
     assert not [n for n in names if n.lower().startswith("numpy")]
-    assert {bx.parse_wheel_name(n)[:2] for n in names} == {("trimesh", "4.6.8"), ("xatlas", "0.0.11")}
+    assert {bx.parse_wheel_name(n)[:2] for n in names} == {("trimesh", "4.6.8"), ("xatlas", "0.0.11"),
+                                                           ("threadpoolctl", "3.6.0")}
     # The pins are pyproject's.
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-    assert {"trimesh==4.6.8", "xatlas==0.0.11"} <= set(deps)
+    assert {"trimesh==4.6.8", "xatlas==0.0.11", "threadpoolctl==3.6.0"} <= set(deps)
 
 
 def test_every_platform_gets_one_loadable_wheel_of_each_package_by_blenders_rules(built: tuple[Path, str]) -> None:
@@ -178,7 +179,7 @@ def test_every_platform_gets_one_loadable_wheel_of_each_package_by_blenders_rule
         for tag in ("cp311", "cp313"):
             fit = [w for w in chosen if bx.wheel_supports(Path(w).name, platform, tag)]
             packages = sorted(bx.parse_wheel_name(Path(w).name)[0] for w in fit)
-            assert packages == ["trimesh", "xatlas"], (platform, tag, chosen)
+            assert packages == ["threadpoolctl", "trimesh", "xatlas"], (platform, tag, chosen)
     # Wheels for the Pythons of every Blender the manifest admits (4.4-5.0: 3.11, 5.1: 3.13), no others.
     versions = ext.python_versions_from_wheels(manifest["wheels"])
     assert isinstance(versions, set) and {v for v in versions if len(v) == 2} == {(3, 11), (3, 13)}, versions
