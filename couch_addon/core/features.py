@@ -96,7 +96,7 @@ def layout_fingerprint() -> str:
                      CONTROLNET_OUTPUT.describe(), CONTACTNET_CONDITION.describe(),
                      CONTACTNET_CONTACTS.describe(), ",".join(map(str, TRAJ_OFFSETS)),
                      ",".join(map(str, CONTROL_OFFSETS)), ",".join(map(str, GATING_INDICES)),
-                     f"fps={FPS}", f"control_radius={CONTROL_RADIUS}"])
+                     f"fps={FPS}", f"control_radius={CONTROL_RADIUS}", "phase_input=sit_segment"])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -171,9 +171,22 @@ def goal_block(root: np.ndarray, yaw: np.ndarray, goal_pos: np.ndarray, goal_dir
 
 
 def phase_block(phase: np.ndarray) -> np.ndarray:
-    """Phi (T, 3): the phase and its angle on the unit circle (walk cycles wrap, sitting does not)."""
+    """PoseNet's predicted Phi (T, 3): the phase and its angle on the unit circle (walk cycles wrap,
+    sitting does not)."""
     a = 2 * np.pi * phase
     return np.stack([phase, np.sin(a), np.cos(a)], -1)
+
+
+def phase_input_block(phase: np.ndarray, sit_segment: np.ndarray) -> np.ndarray:
+    """PoseNet's input Phi (T, 3): the sit phase (0 -> 1 -> 0 from the sit start to the end of the
+    stand-up, 0 elsewhere) and the phase's angle on the unit circle.
+
+    The angle carries the walk cycle, and the first value only the sit's progress, because a raw
+    walk phase jumps 1 -> 0 at every cycle: fed back, that one input step gave the 3 frames after a
+    wrap twice the body's median acceleration (5.8 against 2.7 m/s², 10 fixed scenes, session 7) and
+    heldout_005's pop. The sit phase starts and ends at 0, so this value is continuous throughout."""
+    a = 2 * np.pi * phase
+    return np.stack([np.where(sit_segment, phase, 0.0), np.sin(a), np.cos(a)], -1)
 
 
 def control_block(hands: np.ndarray, contacts: np.ndarray, hand_phase: np.ndarray, active: np.ndarray,

@@ -297,7 +297,7 @@ def posenet_input(i: int, st: State, scene: Scene, track: Track, active: np.ndar
         j_block,
         F.trajectory_block(root, yaw, action, frames)[0],
         F.goal_block(root, yaw, track.goal_pos[idx], goal_dir, track.goal_action[idx], frames)[0],
-        F.phase_block(np.array([st.phase]))[0],
+        F.phase_input_block(np.array([st.phase]), np.array([st.sitting]))[0],
         control, cub, cyl,
     ])
 

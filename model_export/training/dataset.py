@@ -92,6 +92,9 @@ def sequence_features(seq: dict[str, Any], stride: int = 1, folder: str | None =
     hand_phase = seq["hand_phase"].astype(np.float64)
     action = seq["action"].astype(np.float64)
     prev = np.concatenate([joints[:1], joints[:-1]])
+    ev = events(seq)
+    # The rollout's sit segment (`rollout.phase_clock`): from the sit start to the end of the stand-up.
+    sit_segment = (np.arange(n) >= ev["sit_start"]) & (np.arange(n) < ev.get("stood", n))
 
     frames = np.arange(1, n - 1, stride)
     nxt = frames + 1
@@ -100,7 +103,7 @@ def sequence_features(seq: dict[str, Any], stride: int = 1, folder: str | None =
         F.joint_block(joints[frames], glob_rot[frames], root[frames], yaw[frames], prev[frames]),
         F.trajectory_block(root, yaw, action, frames),
         F.goal_block(root, yaw, goal["pos"], goal["dir"], goal["action"], frames),
-        F.phase_block(seq["phase"][frames].astype(np.float64)),
+        F.phase_input_block(seq["phase"][frames].astype(np.float64), sit_segment[frames]),
         F.control_block(hands, contacts, hand_phase, active, root, yaw, frames),
         cuboid, cylinder,
     ], -1)

@@ -11,6 +11,7 @@ import torch
 
 from couch_addon.core import features as F
 from couch_addon.core.nets import load_models
+from model_export.data.capture_format import events
 from model_export.data.synth.__main__ import synthesize
 from model_export.data.synth.sequence import generate
 from model_export.training.dataset import contactnet_samples, new_chair_contactnet_samples, sequence_features
@@ -34,8 +35,16 @@ def test_pose_targets_are_the_next_frames_inputs() -> None:
     assert np.isfinite(x).all() and np.isfinite(y).all()
     j_in, j_out = F.POSENET_INPUT.slice("J"), F.POSENET_OUTPUT.slice("J")
     np.testing.assert_allclose(y[:-1, j_out], x[1:, j_in], atol=1e-5)
-    phi_in, phi_out = F.POSENET_INPUT.slice("Phi"), F.POSENET_OUTPUT.slice("Phi")
-    np.testing.assert_allclose(y[:-1, phi_out], x[1:, phi_in], atol=1e-6)
+    phi_in, phi_out = F.POSENET_INPUT.slice("Phi").start, F.POSENET_OUTPUT.slice("Phi").start
+    # Phi's angle is the next input's; its first value is the phase in the sit segment and 0 elsewhere
+    # (a walk cycle's wrap is not an input step).
+    np.testing.assert_allclose(y[:-1, phi_out + 1:phi_out + 3], x[1:, phi_in + 1:phi_in + 3], atol=1e-6)
+    ev = events(seq)
+    frames = np.arange(2, len(x) + 1)                     # x[1:] are frames 2..: sequence_features' stride-1 frames
+    sit = (frames >= ev["sit_start"]) & (frames < ev.get("stood", 10**9))
+    np.testing.assert_allclose(x[1:, phi_in], np.where(sit, y[:-1, phi_out], 0.0), atol=1e-6)
+    assert sit.any() and (~sit).any() and np.ptp(y[:-1, phi_out][~sit]) > 0.5    # walk cycles there
+    assert np.abs(np.diff(x[:, phi_in])).max() < 0.1      # the input never jumps
     # The occupancy channel of I sees the chair (some voxels inside it).
     occ = x[:, F.POSENET_INPUT.slice("I")].reshape(len(x), 512, 4)[..., 3]
     assert occ.max() == pytest.approx(1.0) and occ.min() == 0.0
