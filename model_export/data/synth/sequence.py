@@ -298,6 +298,10 @@ def generate(index: int, seed: int) -> dict:
     interact = rng.uniform(3.0, 8.0)
     t_int_end = t_seated + 0.4 + interact
     rise_len = drop_len * rng.uniform(0.75, 0.95)
+    stand_rng = np.random.default_rng(np.random.SeedSequence([seed, index // VARIANTS, 2]))
+    # Trunk lean at seat-off (control radians; measured pelvis->neck is about 0.8 x this - 6 deg):
+    # partly the subject's own sit-down lean, partly drawn, capped so it never passes ~70 deg.
+    stand_peak = min(0.5 * lean_peak + np.radians(stand_rng.uniform(33.0, 45.0)), np.radians(84.0))
     if plan.stands_up:
         t_rise0 = t_int_end + 0.35
         t_stood = t_rise0 + rise_len
@@ -379,8 +383,13 @@ def generate(index: int, seed: int) -> dict:
     sit_v = ramp(t, t_drop0, t_seated) - ramp(t, t_rise0 + 0.1, t_stood)
     # The trunk leans forward as the hips start back and peaks early in the drop (as in the CMU take).
     lean_up = ramp(t, t_sit0, t_drop0 + 0.3 * drop_len) - ramp(t, t_drop0 + 0.3 * drop_len, t_seated + 0.5)
-    lean_stand = ramp(t, t_int_end, t_rise0 + 0.35 * rise_len) - ramp(t, t_rise0 + 0.35 * rise_len,
-                                                                      t_stood + 0.3)
+    # Standing up, people lean further than they did sitting down (the weight goes over the feet
+    # before the hips leave the seat) and the lean peaks around seat-off (the pelvis starts up at
+    # t_rise0 + 0.1): the real takes peak at 44-59 deg (pelvis->neck), the capture reached 29-41
+    # with 0.95 x the sit-down lean (issue 12). Its own generator, so nothing drawn before the
+    # stand-up changes; one per group, as the variants of a group share their motion.
+    t_lean_top = t_rise0 + 0.3 * rise_len
+    lean_stand = ramp(t, t_int_end, t_lean_top) - ramp(t, t_lean_top, t_stood + 0.35)
     seated_w = ramp(t, t_drop0 + 0.5 * drop_len, t_seated + 0.6) - ramp(t, t_int_end, t_rise0 + 0.3 * rise_len)
 
     stand_z = body.standing_pelvis_height - 0.012 * h
@@ -390,7 +399,7 @@ def generate(index: int, seed: int) -> dict:
 
     # Trunk lean (radians, forward positive): habit + sitting swing + seated baseline + style.
     lean = (np.radians(subj.posture_lean) * (1 - seated_w) + geo.seated_lean * seated_w
-            + lean_peak * lean_up + lean_peak * 0.95 * lean_stand)
+            + lean_peak * lean_up + stand_peak * lean_stand)
     seated_mask = (t > t_seated + 0.3) & (t < t_int_end)
     t_int0 = t_seated + 0.4
     style_w = ramp(t, t_int0, t_int0 + 1.0) - ramp(t, t_int_end - 1.0, t_int_end)
@@ -403,7 +412,7 @@ def generate(index: int, seed: int) -> dict:
         lean += np.radians(rng.uniform(20, 32)) * style_w
     elif plan.style == "chin_on_hand":
         lean += np.radians(rng.uniform(26, 34)) * style_w
-    sitting_lean = lean_peak * (lean_up + 0.95 * lean_stand)
+    sitting_lean = lean_peak * lean_up + stand_peak * lean_stand
 
     # --- feet: ball plants -> ankle targets
     foot_pitch = foot_pitch + sit_v[:, None] * geo.feet_pitch[None]
