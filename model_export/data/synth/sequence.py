@@ -426,7 +426,8 @@ def generate(index: int, seed: int) -> dict:
 
     def make_controls(extra_lean: np.ndarray, extra_roll: np.ndarray) -> Controls:
         """Trunk from the lean curves; hips flex with the pelvis, the spine bends, the neck keeps the gaze."""
-        total = lean + extra_lean
+        # The stand-up's own lean takes over from a contact's reach lean (the two added passed 75 deg).
+        total = lean + extra_lean * (1 - lean_stand)
         pelvis_pitch = 0.45 * sitting_lean + 0.3 * (total - sitting_lean)
         roll = lat + extra_roll
         c = Controls(
