@@ -65,26 +65,17 @@ def test_the_fixed_scenes_that_popped_have_no_pop_and_a_seat_lift() -> None:
     thr = real_figures()[1]
     for c in synth_clips(True, scenes=picked):
         q = clip_quality(c["joints"], c["fps"], c["height"], c["sdf"], c["events"], thr)
-        if c["name"].startswith("heldout_005"):
-            # The approach's corner is gone; the session-6 PoseNet pops later, walking along the
-            # armchair's side (frames 85-86, see the strict xfail below): from frame 90 on, none.
-            q = clip_quality(c["joints"][90:], c["fps"], c["height"], c["sdf"], None, thr)
-            assert q["pop_frames"] == 0, (c["name"], q["acc_peak_core"])
-            continue
         assert q["pop_frames"] == 0 and q["acc_peak_core"] < 25.0, (c["name"], q["acc_peak_core"])
         assert q["stand_up_count"] == 1 and 0.3 <= q["stand_up_s"][0] <= 1.0, c["name"]
         if c["name"].startswith("heldout_006"):
             assert q["seat_sinking_cm"] < 1.0
 
 
-@pytest.mark.xfail(strict=True, reason="session-6 PoseNet: walking along the box armchair's side (heldout_005, "
-                   "frames 85-86) the pelvis sags 11 cm over 7 frames, then rises 3.5 cm in one: "
-                   "54 m/s2 (the previous PoseNet: no pop there)")
 def test_the_walk_round_the_box_armchair_has_no_pop() -> None:
     """heldout_005 (a start behind a box armchair), lock on: no frame over the pop threshold on the
-    whole clip. Fails with the shipped PoseNet; fix it where it comes from (the network's crouch
-    beside the armrest: the grounded left foot stays on the floor through it, so the jump is PoseNet's own
-    pose, not the grounding) and drop the xfail."""
+    whole clip. The session-6 PoseNet popped walking along the armchair's side (frames 85-86, 54 m/s²),
+    the frame after its walk phase wrapped 0.99 -> 0.02: that raw phase was an input. PoseNet's input
+    Phi now holds the sit phase only (`features.phase_input_block`), and the pop is gone."""
     from model_export.evaluation.motion_report import SCENES, real_figures, synth_clips
 
     thr = real_figures()[1]
