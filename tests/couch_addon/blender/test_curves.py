@@ -87,7 +87,10 @@ def test_reduced_keys_stay_within_the_bound_at_every_frame(addon: Any) -> None:
         assert rot.max() <= ANGLE * 1.001, (interpolation, math.degrees(rot.max()))
         assert loc.max() <= DISTANCE * 1.001, (interpolation, loc.max())
         assert drift.max() < 0.02      # errors add up along a chain: 0.1 deg per joint, a few mm at the hands
-    assert kept["LINEAR"] < 0.3 and kept["BEZIER"] < 0.3 and kept["CONSTANT"] < 0.5, kept
+    # The share of keys a 0.1° / 1 mm bound keeps depends on the motion: 18 / 21 / 29 % with the
+    # session-6 PoseNet, 27 / 32 / 50 % with session 7's (its seated body drifts more: median joint
+    # speed 0.058 against 0.047 deg/frame on the report's 10 scenes; frame-to-frame jerk is not higher).
+    assert kept["LINEAR"] < 0.35 and kept["BEZIER"] < 0.4 and kept["CONSTANT"] < 0.6, kept
     # Without reduction a Bezier or stepped take plays the full bake's pose on every frame.
     ref_basis, _ = pose_at_every_frame(arm, full)
     stepped = full.copy()

@@ -81,12 +81,8 @@ def test_rollout_is_the_batch_of_one_and_matches_the_reference(setup) -> None:
     start = _start(pose, -0.3, 3.0)             # behind the chair: around it first
     fast = rollout(models, body, scene, start, 0.3, 240)
     ref = rollout_reference(models, body, scene, start, 0.3, 240)
-    # The batched rollout senses 32 frames in one call, the reference one frame: their sensor values can
-    # differ in the last float64 bit, which the float32 encoders mostly hide; a 1e-8 step in PoseNet's
-    # output at one frame grows to ~1e-7 over the clip (a tiny model of session 7: 7.5e-8), so the
-    # bound is the 1e-6, not bit equality.
     for key, v in ref.items():
-        assert np.abs(np.asarray(fast[key], float) - np.asarray(v, float)).max() <= 1e-6, key
+        assert np.abs(np.asarray(fast[key], float) - np.asarray(v, float)).max() <= 1e-9, key
 
 
 def test_synthesize_variants_post_process_each_clip_as_synthesize(setup) -> None:
