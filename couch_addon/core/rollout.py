@@ -488,6 +488,7 @@ def rollout(models: Models, body: Body, scene: Scene, start: np.ndarray, start_y
     return rollout_batch(models, body, [scene], [np.asarray(start, float)], start_yaw, frames, stand_up, progress)[0]
 
 
+@one_blas_thread     # as `rollout`: BLAS threads split a product's sums differently (4e-8 m apart in 240 frames)
 def rollout_reference(models: Models, body: Body, scene: Scene, start: np.ndarray, start_yaw: float,
                       frames: int, stand_up: bool = False, progress: Callable[[float], None] | None = None,
                       ) -> dict[str, np.ndarray]:
