@@ -53,9 +53,9 @@ from .threads import one_blas_thread
 
 _T = TypeVar("_T")
 _HANDS = slice(JOINT_INDEX["L_Hand"], JOINT_INDEX["R_Hand"] + 1)     # the palms, 22 and 23
-_FEET = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
+_FEET = slice(JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"] + 1)      # 10 and 11
 _WRISTS = slice(int(PARENTS[_HANDS.start]), int(PARENTS[_HANDS.start + 1]) + 1)
-assert _HANDS == slice(22, 24) and _WRISTS == slice(20, 22)
+assert _HANDS == slice(22, 24) and _WRISTS == slice(20, 22) and _FEET == slice(10, 12)
 _KEYS = len(F.CONTROL_OFFSETS)
 _PAST = PIVOT_FRAME // 5 + 1     # trajectory keys up to the pivot (the phase window's past)
 _FADE = np.linspace(1.0, 0.0, _KEYS)[:, None]
@@ -66,7 +66,9 @@ _PELVIS_XY = slice(_J.start, _J.start + 2)   # rollout.pelvis_on_root
 _IN = F.POSENET_INPUT
 _XJ, _XT, _XG, _XPHI, _XC, _XI, _XE = (_IN.slice(b) for b in ("J", "T", "G", "Phi", "C", "I", "E"))
 assert _XI.stop == _XE.start and _XE.stop == _IN.size     # the sensors are X's tail (`_static_inputs`)
-_CHUNK = 32     # frames of track-only inputs computed at once (bounds their memory: 110 kB a frame a scene)
+# Frames of track-only inputs computed at once: _CHUNK_ROWS scene-frames, at least _CHUNK frames (their
+# memory: 110 kB a frame a scene; their fixed cost, ~0.3 ms a chunk, spread over more frames for few scenes).
+_CHUNK, _CHUNK_ROWS = 32, 128
 
 
 def _per_scene(value: _T | Sequence[_T], n: int, what: str) -> list[_T]:
@@ -165,7 +167,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         cstate = models.controlnet.init_state(n)
         ch, cc = cstate.h.copy(), cstate.c.copy()
     offsets = np.stack([b.offsets for b in body_l])
-    floor_foot = np.array([b.rest_joints[_FEET[0], 2] for b in body_l])
+    floor_foot = np.array([b.rest_joints[_FEET.start, 2] for b in body_l])
     groups = _sensor_groups(scenes)
     clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
     x_lo, x_hi = _clip_bounds(models)
@@ -180,31 +182,38 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     chunk_start = 0
     all_rows, all_running = np.arange(n), int(frame_l.min())
     step_any = per_frame.active.any(-1) & use_control              # (N, T + 1): ControlNet runs
+    # While every scene runs, whether ControlNet steps on any / every scene and drives any / every
+    # hand come from these per-frame counts as Python bools (numpy's any / all cost microseconds).
+    n_step, n_active = step_any.sum(0).tolist(), per_frame.active.sum((0, 2)).tolist()
+    all_had_control = False                                      # every scene has had a C+
+    lift = np.ones(n)                                            # grounding: 1, or 1 - phase sitting
     for i in range(total):
         # Every scene still running: a slice (views, no copies) while all are.
         rows_a = all_rows if i < all_running else np.flatnonzero(frame_l > i)
         rows: slice | np.ndarray = slice(None) if len(rows_a) == n else rows_a
         a = len(rows_a)
+        direct = isinstance(rows, slice)
         if i == chunk_start or x_static.shape[0] != a:
             # The parts of X that follow from the track alone (root on the track: T, G, I, E), for
-            # the next _CHUNK frames of every running scene in a few vectorised calls.
+            # the next chunk of frames of every running scene in a few vectorised calls.
             chunk_start = i
-            x_static, scene_code = _static_inputs(models, tr, scenes, groups, rows_a, i, min(total, i + _CHUNK),
-                                                  x_lo, x_hi)
+            x_static, scene_code = _static_inputs(models, tr, scenes, groups, rows_a, i,
+                                                  min(total, i + max(_CHUNK, _CHUNK_ROWS // a)), x_lo, x_hi)
         k = i - chunk_start
         if k + 1 == x_static.shape[1]:
             chunk_start = i + 1
         # --- which hands ControlNet drives (rollout.control_active): from the track alone
         active = per_frame.active[rows, i]
+        any_active, all_active = (n_active[i] > 0, n_active[i] == 2 * n) if direct else (active.any(), active.all())
         rot_i = per_frame.rot[rows, i]
         hands = joints[rows, _HANDS]
         # --- ControlNet (rollout.controlnet_step) on the scenes it drives
         c_prev, c_prev_ok = control[rows], has_control[rows]
         step = step_any[rows, i]
         new_phase = np.zeros((a, 2))
-        if step.any():
+        if n_step[i] > 0 if direct else step.any():
             c_prev, c_prev_ok = c_prev.copy(), c_prev_ok.copy()
-            every = bool(step.all())
+            every = n_step[i] == n if direct else bool(step.all())
             sel: slice | np.ndarray = rows if every else rows_a[step]
             act = active if every else active[step]
             m = a if every else len(sel)
@@ -214,20 +223,23 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             x_c = np.zeros((m, F.CONTROLNET_INPUT.size))
             rel = (hands if every else joints[sel, _HANDS]) - contacts0[sel]
             line = np.einsum("fji,fkhj->fkhi", rot_i if every else rot_i[step], rel[:, None] * _LINE)
-            np.copyto(x_c[:, :42].reshape(m, 2, _KEYS, 3), line.transpose(0, 2, 1, 3), where=act[:, :, None, None])
+            # (Every hand driven, the masks are all True: plain copies.)
+            np.copyto(x_c[:, :42].reshape(m, 2, _KEYS, 3), line.transpose(0, 2, 1, 3),
+                      where=all_active or act[:, :, None, None])
             window = x_c[:, 42:].reshape(m, 2, len(F.TRAJ_OFFSETS))
-            np.copyto(window[:, :, :_PAST], history[sel, ::5].transpose(0, 2, 1), where=act[:, :, None])
+            np.copyto(window[:, :, :_PAST], history[sel, ::5].transpose(0, 2, 1), where=all_active or act[:, :, None])
             np.copyto(window[:, :, _PAST:], control[sel, 42:].reshape(m, 2, _KEYS)[:, :, 1:],
-                      where=(act & has_control[sel][:, None])[:, :, None])
+                      where=(all_active and all_had_control) or (act & has_control[sel][:, None])[:, :, None])
             state = type(cstate)(ch[:, sel], cc[:, sel])
             c, state = models.controlnet.step(x_c, state)
-            c = np.where(per_frame.mask[rows, i] if every else per_frame.mask[sel, i], c, np.float32(0.0))
+            if not all_active:
+                c = np.where(per_frame.mask[rows, i] if every else per_frame.mask[sel, i], c, np.float32(0.0))
             ch[:, sel], cc[:, sel] = state.h, state.c
             control[sel], has_control[sel] = c, True
             if every:
-                new_phase[:] = np.clip(c[:, 42::_KEYS], 0, 1)
+                np.minimum(np.maximum(c[:, 42::_KEYS], 0), 1, out=new_phase)     # np.clip, without its wrapper
             else:
-                new_phase[step] = np.clip(c[:, 42::_KEYS], 0, 1)
+                new_phase[step] = np.minimum(np.maximum(c[:, 42::_KEYS], 0), 1)
         history[rows, :-1] = history[rows, 1:]
         history[rows, -1] = new_phase
         # --- X_i (rollout.posenet_input): the track's parts precomputed, then J, Phi and C
@@ -237,10 +249,16 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             x[:, _XC] = F.baseline_control(np.swapaxes(rel, -1, -2), active)
         else:
             # C_i: the plan made one frame earlier, or this frame's on the first one, else zero.
-            fresh = step & ~c_prev_ok
-            c_in = np.where(fresh[:, None], control[rows], c_prev) if fresh.any() else c_prev
-            x[:, _XC] = np.where(per_frame.mask[rows, i], c_in, np.float32(0.0))
-            _anchor(x[:, _XC], hands, contacts0[rows], rot_i, active, c_prev_ok | step)
+            if all_had_control:
+                c_in, from_net = c_prev, True
+            else:
+                fresh = step & ~c_prev_ok
+                c_in = np.where(fresh[:, None], control[rows], c_prev) if fresh.any() else c_prev
+                from_net = c_prev_ok | step
+                all_had_control = bool(has_control.all())
+            x[:, _XC] = c_in if all_active else np.where(per_frame.mask[rows, i], c_in, np.float32(0.0))
+            if any_active:
+                _anchor(x[:, _XC], hands, contacts0[rows], rot_i, active, from_net, all_active)
             x[:, _XC] *= per_frame.weight[rows, i][:, None]        # rollout.control_weight
         x[:, _XJ] = net_j[rows] if i > 0 else j_first[rows]
         ph = phase[rows]                                          # F.phase_block, written in place
@@ -257,16 +275,16 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         glob = np.empty((a, 24, 3, 3))                           # the palms (22, 23) turn with the wrists
         np.matmul(rot[:, None], sixd_to_matrix(j[:, :, 3:9]), out=glob[:, :NUM_NET_JOINTS])
         glob[:, NUM_NET_JOINTS:] = glob[:, _WRISTS]
-        direct = isinstance(rows, slice)
         local = global_to_local(glob, out=rec["local_rot"][:, i] if direct else None)
-        for kk, r in enumerate(rows_a):
+        phis = y[:, _PHI]
+        for kk, r in enumerate(rows_a.tolist()):              # Python ints index lists and arrays faster
             ck = clocks[r]
-            ck.phase, ck.sitting = phase_clock(i, y[kk, _PHI], ck, tracks[r])
+            ck.phase, ck.sitting = phase_clock(i, phis[kk], ck, tracks[r])
             phase[r], sitting[r] = ck.phase, ck.sitting
+            lift[r] = 1.0 - ck.phase if ck.sitting else 1.0
         g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows],
                                                  out=(rec["glob_rot"][:, i], rec["joints"][:, i]) if direct else None)
-        lift = np.where(sitting[rows], 1.0 - phase[rows], 1.0)
-        shift = (floor_foot[rows] - j_new[:, _FEET, 2].min(1)) * lift
+        shift = (floor_foot[rows] - np.minimum.reduce(j_new[:, _FEET, 2], axis=1)) * lift[rows]
         j_new[..., 2] += shift[:, None]
         nj = y[:, _J]
         nj.reshape(a, NUM_NET_JOINTS, 12)[:, :, 2] += shift.astype(np.float32)[:, None]
@@ -375,33 +393,51 @@ def _static_inputs(models: Models, tr: _Tracks, scenes: list[Scene], groups: lis
             # each distinct root and yaw is sensed once (a frame's I and E depend on nothing else).
             pose_rows = np.concatenate([p_root.reshape(a, m, 3)[ids].reshape(-1, 3),
                                         p_yaw.reshape(a, m)[ids].reshape(-1, 1)], 1)
-            distinct, back = np.unique(pose_rows, axis=0, return_inverse=True)
+            distinct, back = _distinct_rows(pose_rows)
             sensed = np.empty((len(distinct), _IN.size - _XI.start))       # X's tail: I then E
             ni = _XI.stop - _XI.start
             sensed[:, :ni], sensed[:, ni:] = sensors.sense(sc.field, sc.bounds, sc.chair_pose, distinct[:, :3],
                                                            distinct[:, 3])
             np.clip(sensed, x_lo[_XI.start:], x_hi[_XI.start:], out=sensed)
             code = models.posenet.encode_sensors(sensed)
-            scene_code[ids] = code[back.reshape(-1)].reshape(len(ids), m, -1)
+            scene_code[ids] = code[back].reshape(len(ids), m, -1)
     return x, scene_code
 
 
+def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows of (K, W) float rows, first seen first, and each row's index among them:
+    `np.unique(rows, axis=0, return_inverse=True)` but for the order (which no caller reads) and
+    -0.0 against 0.0 (told apart here, sensed alike), by the rows' bytes in a dict (np.unique
+    sorts a structured view, ~0.3 ms for a chunk's 32 rows)."""
+    raw, width = np.ascontiguousarray(rows).tobytes(), rows.shape[1] * rows.itemsize
+    index: dict[bytes, int] = {}
+    first: list[int] = []
+    back = []
+    for k in range(len(rows)):
+        key = raw[k * width:(k + 1) * width]
+        d = index.get(key)
+        if d is None:
+            d = index[key] = len(first)
+            first.append(k)
+        back.append(d)
+    return rows[first], np.array(back)
+
+
 def _anchor(c: np.ndarray, hands: np.ndarray, contacts: np.ndarray, rot: np.ndarray, active: np.ndarray,
-            float32: np.ndarray) -> None:
+            float32: np.ndarray | bool, all_active: bool) -> None:
     """rollout._anchor_control for rows, in place on C (A, 56) float64 (C's key 0 on the palm now;
     `rot` is rot_z of the root's yaw); `float32` marks the rows whose C came from ControlNet (float32,
-    so the corrected keys are rounded to float32 as there) rather than the float64 zeros. Hands that
-    are not driven keep their (masked, zero) keys."""
-    if not active.any():
-        return
+    so the corrected keys are rounded to float32 as there) rather than the float64 zeros (True: all
+    rows). Hands that are not driven (`active`; `all_active`: none such) keep their (masked, zero)
+    keys; the caller skips rows where no hand is driven."""
     rel = (hands - contacts) @ rot                                         # (A, 2, 3) in the root frame
     keys = c[:, :42].reshape(len(c), 2, _KEYS, 3)                          # a view into c
     moved = keys + (rel[:, :, None, :] - keys[:, :, :1]) * _FADE
-    if float32.all():
+    if float32 is True or float32.all():
         moved = moved.astype(np.float32).astype(np.float64)
     elif float32.any():
         moved = np.where(float32[:, None, None, None], moved.astype(np.float32).astype(np.float64), moved)
-    if active.all():
+    if all_active:
         keys[:] = moved
     else:
         np.copyto(keys, moved, where=active[:, :, None, None])

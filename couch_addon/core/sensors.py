@@ -180,12 +180,13 @@ def contactnet_cuboid_sensor(field: MeshField, bbox: np.ndarray | None = None) -
 
 def ego_cylinder_sensor(field: MeshField, chair_pose: np.ndarray, root_pos: np.ndarray,
                         root_yaw: np.ndarray | float, radius: float = CYLINDER_RADIUS,
-                        height: float = CYLINDER_HEIGHT, chunk: int = 128) -> np.ndarray:
+                        height: float = CYLINDER_HEIGHT, chunk: int = 16) -> np.ndarray:
     """E: (1408,) for one frame or (T, 1408) for a batch; chair occupancy at the cylinder's cells.
 
     The cylinder is fixed in the root frame (its base on the root frame's origin). Layout in the
     module docstring; `radius` / `height` other than the defaults scale the cells (the occupancy
-    step stays the largest cell spacing).
+    step stays the largest cell spacing). `chunk` frames are looked up at once: 16 keeps a lookup's
+    intermediates (22k points) near a 1 MB L2 cache; 128 cost 3x the time a frame for 256 frames.
     """
     default = radius == CYLINDER_RADIUS and height == CYLINDER_HEIGHT
     cells_t = _CYL_CELLS_T if default else np.ascontiguousarray(cylinder_cells(radius, height).T)

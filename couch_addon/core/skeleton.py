@@ -173,7 +173,9 @@ def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offse
     """`forward_kinematics` with one numpy call per depth of the tree (8) instead of one per joint
     (23): the same products, for the rollout's per-frame FK where the call overhead dominates.
     Each depth's joints are a contiguous range in SMPL's order, so the products write straight into
-    views (no gathers); the bone vectors of all joints are one call once the rotations are known.
+    views (no gathers); the bone vectors of all joints are one call once the rotations are known,
+    and the positions are one running sum along each chain from the pelvis (`np.cumsum` adds in
+    the chain's order, as the joint-by-joint sums do).
     local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3); `out`: (B, J, 3, 3) and (B, J, 3)
     arrays to write the result into (e.g. views of a recording)."""
     b, n = local_rot.shape[:2]
@@ -182,14 +184,36 @@ def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offse
     else:
         glob_r, glob_p = out
     glob_r[:, 0] = local_rot[:, 0]
-    levels = _LEVELS[n]
-    for joints, parents in levels:
+    for joints, parents in _LEVELS[n]:
         np.matmul(glob_r[:, parents], local_rot[:, joints], out=glob_r[:, joints])
-    bones = np.matmul(glob_r[:, PARENTS[1:n]], offsets[:, 1:, :, None])[..., 0]      # (B, J - 1, 3)
-    glob_p[:, 0] = root_pos
-    for joints, parents in levels:
-        np.add(glob_p[:, parents], bones[:, joints.start - 1:joints.stop - 1], out=glob_p[:, joints])
+    terms = np.empty((b, n + 1, 3), dtype=glob_p.dtype)         # the pelvis, the J - 1 bones, a zero
+    terms[:, 0] = root_pos
+    np.matmul(glob_r[:, PARENTS[1:n]], offsets[:, 1:, :, None], out=terms[:, 1:n, :, None])
+    terms[:, n] = 0.0
+    path, chain, step = _CHAINS[n]
+    glob_p[:] = np.cumsum(terms[:, path], axis=2)[:, chain, step]
     return glob_r, glob_p
+
+
+def _chains(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The tree as chains from the pelvis to each leaf, for `forward_kinematics_levels`' running
+    sums: `path` (C, L) indexes [pelvis, bone 1 .. bone J-1, zero] (bone j is joint j's, padded with
+    the zero past a chain's end), and joint j's position is the sum at (`chain[j]`, `step[j]`)."""
+    leaves = sorted(set(range(n)) - {int(p) for p in PARENTS[1:n]})
+    walks = []
+    for leaf in leaves:
+        walk = [leaf]
+        while walk[-1] != 0:
+            walk.append(int(PARENTS[walk[-1]]))
+        walks.append(walk[::-1])
+    length = max(len(w) for w in walks)
+    path = np.array([[0] + w[1:] + [n] * (length - len(w)) for w in walks])
+    where = {}
+    for c, w in enumerate(walks):
+        for k, j in enumerate(w):
+            where.setdefault(j, (c, k))
+    chain, step = (np.array([where[j][i] for j in range(n)]) for i in (0, 1))
+    return path, chain, step
 
 
 def _levels(n: int) -> list[tuple[slice, slice | np.ndarray]]:
@@ -315,7 +339,7 @@ def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     d6 = np.asarray(d6, dtype=np.float64)
     a_raw = d6[..., 0:3]
     na = _norm3(a_raw)
-    if na.min() < 1e-9:
+    if np.minimum.reduce(na, axis=None) < 1e-9:                # na.min() without its Python layers
         a_raw = np.where(na < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
         na = _norm3(a_raw)
     out = np.empty(d6.shape[:-1] + (3, 3))
@@ -324,19 +348,18 @@ def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     b_in = d6[..., 3:6]
     b_raw = b_in - np.add.reduce(a * b_in, axis=-1, keepdims=True) * a
     nb = _norm3(b_raw)
-    if nb.min() < 1e-9:
+    if np.minimum.reduce(nb, axis=None) < 1e-9:
         fallback = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
         fallback = fallback - np.sum(a * fallback, -1, keepdims=True) * a
         b_raw = np.where(nb < 1e-9, fallback, b_raw)
         nb = _norm3(b_raw)
-    b = out[..., 1]
-    np.divide(b_raw, np.maximum(nb, 1e-12), out=b)
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    np.subtract(a1 * b2, a2 * b1, out=out[..., 0, 2])           # a x b, as np.cross computes it
-    np.subtract(a2 * b0, a0 * b2, out=out[..., 1, 2])
-    np.subtract(a0 * b1, a1 * b0, out=out[..., 2, 2])
+    np.divide(b_raw, np.maximum(nb, 1e-12), out=out[..., 1])
+    r1, r2 = out[..., _ROLL1, :2], out[..., _ROLL2, :2]          # a and b with rows (1, 2, 0) and (2, 0, 1)
+    np.subtract(r1[..., 0] * r2[..., 1], r2[..., 0] * r1[..., 1], out=out[..., 2])   # a x b, as np.cross
     return out
+
+
+_ROLL1, _ROLL2 = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 
 def _sixd_to_matrix_reference(d6: np.ndarray) -> np.ndarray:
@@ -419,3 +442,4 @@ def slerp_matrices(r0: np.ndarray, r1: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 _LEVELS = {n: _levels(n) for n in (22, 24)}   # the joints of each depth and their parents
+_CHAINS = {n: _chains(n) for n in (22, 24)}
