@@ -10,6 +10,8 @@ generalised winding number), and the grid passes: exact node distances by octree
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -207,6 +209,7 @@ _TOP_BLOCKS = 64        # about this many top-level blocks; each tests every tri
 _SLACK = 1e-9           # m: the culling bounds' allowance for rounding (distances are ~0.01-1 m)
 _GRADIENT_MIN = 1e-6    # m: closer than this to a triangle, its distance's gradient is not trusted
 _DEPTH2_MAX = 4_000_000  # (pair, node) bounds held at once when 4^3-node blocks go straight to nodes
+_MAX_WORKERS = 4        # threads sharing the grid's top-level batches
 
 
 def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
@@ -232,7 +235,8 @@ def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> 
                     -1).reshape(-1, 3)
     out = np.empty(tuple(n))
     per_batch = max(1, _BATCH_NODES // 8 ** top)
-    for start in range(0, len(tops), per_batch):
+
+    def batch(start: int) -> None:
         coords = tops[start:start + per_batch]
         pb = np.repeat(np.arange(len(coords)), nf)
         pt = np.tile(np.arange(nf), len(coords))
@@ -246,6 +250,17 @@ def grid_distances(tri: np.ndarray, lo: np.ndarray, n: np.ndarray, h: float) -> 
             level -= depth
         out[coords[:, 0], coords[:, 1], coords[:, 2]] = _node_distances(lo + h * coords.astype(np.float64), tri,
                                                                         pb, pt, lower)
+
+    # Batches are independent and write disjoint nodes; numpy releases the GIL in its array work,
+    # so threads (one per core, at most 4) share the build.
+    starts = range(0, len(tops), per_batch)
+    workers = min(_MAX_WORKERS, os.cpu_count() or 1, len(starts))
+    if workers > 1:
+        with ThreadPoolExecutor(workers) as pool:
+            list(pool.map(batch, starts))
+    else:
+        for start in starts:
+            batch(start)
     return out
 
 

@@ -15,6 +15,8 @@ Prints ``name: value`` lines:
   ``variants8_ratio`` (sequential takes would be 8). ``rollout_to_nets`` is rollout_fps / nets_fps
   (the rollout runs PoseNet's sensor encoders once per distinct root and yaw, outside the per-frame
   call that nets_fps times, so this can approach or pass 1 without the rollout cheating on math).
+- ``chair_100k_ready_seconds`` (and ``_cpu_seconds``): Estimate chair and the chair's field for a
+  catalogue chair subdivided to 147k triangles (`bench_dense_chair`).
 - ``nets_fps``: one PoseNet call plus one ControlNet step, batch 1 (`model_export.evaluation.bench_nets`),
   with ``posenet_fps`` and ``controlnet_fps``.
 - with ``--blender``: ``bake_16s_seconds``, the wall time from contacts to keys inside the bpy
@@ -113,6 +115,28 @@ def bench_variants(models: Models, body: object, field: MeshField, chair: Chair,
     return {f"variants{n}_seconds": variants, "single16_seconds": single, f"variants{n}_ratio": variants / single,
             f"variants{n}_cpu_seconds": variants_cpu, "single16_cpu_seconds": single_cpu,
             f"variants{n}_ratio_cpu": variants_cpu / single_cpu}
+
+
+def bench_dense_chair(repeats: int) -> dict[str, float]:
+    """chair_100k_* (issue 13's "a 100k-triangle chair ready in 3 s"): a catalogue chair subdivided to
+    over 100,000 triangles, Estimate chair plus its MeshField (clustered, then the grid), wall and
+    CPU seconds (the grid build shares its batches between threads), best of `repeats`."""
+    import trimesh
+
+    from couch_addon.core.chair import chair_field, estimate_chair
+
+    v, f, _ = chair_by_id("heldout_004").mesh()
+    mesh = trimesh.Trimesh(v, f, process=False)
+    while len(mesh.faces) < 100_000:
+        mesh = mesh.subdivide()
+    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    best = (float("inf"), float("inf"))
+    for _ in range(max(1, repeats)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        chair_field(estimate_chair(v, f))
+        best = min(best, (time.perf_counter() - t0, time.process_time() - c0))
+    return {"chair_100k_ready_seconds": best[0], "chair_100k_ready_cpu_seconds": best[1],
+            "chair_100k_triangles": float(len(f))}
 
 
 # ---------------------------------------------------------------- inside Blender
@@ -230,6 +254,7 @@ def main(argv: list[str] | None = None) -> None:
     result.update(bench_rollout(models, chair_by_id(args.chair), args.seconds, args.repeats))
     result.update(bench_nets.bench(models, args.frames))
     result["rollout_to_nets"] = float(result["rollout_fps"]) / float(result["nets_fps"])
+    result.update(bench_dense_chair(args.repeats))
     if args.blender:
         result.update(bench_blender(args.chair, args.seconds, args.repeats, args.model))
     for name, value in result.items():

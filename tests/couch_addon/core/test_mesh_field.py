@@ -5,6 +5,7 @@ clustered under the triangle budget. Pinned against the procedural chairs' exact
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from couch_addon.core import sensors as S
 from couch_addon.core.mesh_field import FIELD_MAX_TRIANGLES, MeshField
@@ -173,3 +174,19 @@ def test_grid_distances_are_the_brute_force_minimum_bit_for_bit() -> None:
             pair_distances(p, field._tri, np.repeat(np.arange(len(p)), nt), np.tile(np.arange(nt), len(p)))
             .reshape(len(p), nt).min(1) for p in np.array_split(nodes, max(1, len(nodes) * nt // 2_000_000))])
         assert np.array_equal(fast.reshape(-1), plain)
+
+
+def test_grid_build_on_threads_is_the_one_thread_build(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The grid's top-level batches run on a thread pool: they write disjoint nodes, so the grid is the
+    same floats with one worker as with four (a race or a shared buffer would show here)."""
+    from couch_addon.core import mesh_field_build
+    from couch_addon.core.mesh_field_build import grid_distances
+
+    v, f, _ = chair_by_id("heldout_004").mesh()
+    field = MeshField(*_subdivide(v, f, 1), build_grid=False)
+    lo, h = field.bounds[0] - 0.1, 0.02
+    n = np.ceil((field.bounds[1] + 0.1 - lo) / h).astype(np.int64) + 1
+    monkeypatch.setattr(mesh_field_build.os, "cpu_count", lambda: 4)
+    threaded = grid_distances(field._tri, lo, n, h)
+    monkeypatch.setattr(mesh_field_build, "_MAX_WORKERS", 1)
+    assert np.array_equal(threaded, grid_distances(field._tri, lo, n, h))
