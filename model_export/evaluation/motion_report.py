@@ -368,9 +368,10 @@ def main(argv: list[str] | None = None) -> int:
                                  description=__doc__.splitlines()[0])
     ap.add_argument("clips", nargs="*", help="capture .npz sequences or BVH takes")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--scenes", action="store_true", help="also the shipped model on the fixed scenes, lock on and off")
+    ap.add_argument("--scenes", action="store_true", help="also --model on the fixed scenes, lock on and off")
     ap.add_argument("--seconds", type=float, default=16.0)
     ap.add_argument("--render", action="store_true", help="also transitions.png: stick figures beside the real takes")
+    ap.add_argument("--model", default=str(SHIPPED), help="model file for --scenes (default: the shipped one)")
     args = ap.parse_args(argv)
     real, thr = real_figures()
     groups: dict[str, list[dict[str, Any]]] = {}
@@ -383,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenes:
         from couch_addon.core.nets import load_models
 
-        models = load_models(SHIPPED)
+        models = load_models(args.model)
         for lock in (False, True):
             clips = synth_clips(lock, models, seconds=args.seconds)
             if lock:

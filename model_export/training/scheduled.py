@@ -213,12 +213,33 @@ def contact_windows(aux: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarr
     return (csum[starts + steps] - csum[starts]) > 0
 
 
+PHI_IN = F.POSENET_INPUT.slice("Phi").start                       # the sit phase PoseNet reads (0 outside)
+PELVIS_VZ = F.POSENET_INPUT.slice("J").start + 11                  # the pelvis's vertical velocity in J
+TRANSITION_SPEED = 0.1     # m/s: the pelvis rises or sinks faster than this inside the sit segment
+TRANSITION_PAD = 15        # frames either side: the trunk leans before the pelvis moves
+
+
+def transition_frames(x: np.ndarray, follows: np.ndarray) -> np.ndarray:
+    """(N,) the frames of a sit-down or stand-up (raw features): inside the sit segment with the
+    pelvis moving vertically, widened by TRANSITION_PAD frames within the sequence. A stand-up is 1 s
+    of a 17 s take, so drawn uniformly it is 2-3 % of the frames; its lean was not learned (issue 12:
+    teacher-forced, one frame ahead, the shipped file's stand-up peak lean was 13 degrees short)."""
+    core = (x[:, PHI_IN] > 0) & (np.abs(x[:, PELVIS_VZ]) > TRANSITION_SPEED)
+    seq = np.cumsum(~follows)                                   # sequence number of every frame
+    out = core.copy()
+    for shift in range(1, TRANSITION_PAD + 1):
+        out[shift:] |= core[:-shift] & (seq[shift:] == seq[:-shift])
+        out[:-shift] |= core[shift:] & (seq[:-shift] == seq[shift:])
+    return out
+
+
 def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = None, steps: int = 45,
               windows: int = 6000, sequences: int = 450, lr: float = 2e-4, batch: int = 32,
               palm_weight: float = 0.5, contact_oversample: float = 3.0, teacher_weight: float = 0.5,
               contact_shift: float = 0.12, pelvis_weight: float = 1.0, seed: int = 0, tiny: bool = False,
               control: str = "couch", features: Path | None = None, controlnet_loop: bool = False,
-              reach_before: tuple[int, int] = (5, 30), log=print) -> Path:
+              reach_before: tuple[int, int] = (5, 30), transition_oversample: float = 1.0,
+              log=print) -> Path:
     """Fine-tune BASE's PoseNet on `windows` rollout windows; export OUT/couch_models.npz."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -255,7 +276,14 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
         on_frame[starts] = on_at
     has_contact = contact_windows(aux, starts, steps)
     weights = np.where(has_contact, contact_oversample, 1.0)
+    # Sit-downs and stand-ups drawn `transition_oversample` times as often, in the rollout windows
+    # and in the teacher-forced frames (half of those from transitions when oversampled).
+    transition = transition_frames(x, consecutive(x, y))
+    tsum = np.concatenate([[0], np.cumsum(transition)])
+    has_transition = (tsum[np.minimum(starts + steps, len(x))] - tsum[starts]) > 0
+    weights = weights * np.where(has_transition, transition_oversample, 1.0)
     weights /= weights.sum()
+    transition_idx = np.flatnonzero(transition)
     x -= norm["posenet/x_mean"]
     x /= norm["posenet/x_std"]
     xn = torch.from_numpy(x)
@@ -277,8 +305,8 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     rng = np.random.default_rng(seed)
     n_batches = max(1, windows // batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, n_batches)
-    log(f"{len(starts)} windows of {steps} frames ({has_contact.mean():.0%} with a contact), "
-        f"{n_batches} batches of {batch}")
+    log(f"{len(starts)} windows of {steps} frames ({has_contact.mean():.0%} with a contact, "
+        f"{has_transition.mean():.0%} with a sit-down or stand-up), {n_batches} batches of {batch}")
     history: dict[str, list[float]] = {"loss": [], "mse": [], "palm_cm": [], "pelvis_cm": [], "teacher": []}
     if controlnet_loop:
         history["hold_cm"] = []
@@ -297,7 +325,10 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     for step in range(first, n_batches):
         chosen = torch.from_numpy(rng.choice(starts, size=batch, p=weights))
         loss, parts = loss_fn(model, xn, yn, auxt, chosen, gen)
-        tf_idx = torch.from_numpy(rng.integers(0, len(xn), size=4 * batch))
+        tf_idx = rng.integers(0, len(xn), size=4 * batch)
+        if transition_oversample > 1.0 and len(transition_idx):
+            tf_idx[: 2 * batch] = rng.choice(transition_idx, size=2 * batch)
+        tf_idx = torch.from_numpy(tf_idx)
         teacher = torch.nn.functional.mse_loss(model(xn[tf_idx]), yn[tf_idx])
         total = loss + teacher_weight * teacher
         opt.zero_grad()
@@ -331,6 +362,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
                "sequences": sequences, "palm_weight": palm_weight, "teacher_weight": teacher_weight,
                "contact_shift": contact_shift, "pelvis_weight": pelvis_weight, "controlnet_loop": controlnet_loop,
+               "transition_oversample": transition_oversample,
                "reach_before": list(reach_before) if controlnet_loop else None,
                "seconds": round(time.time() - t0, 1), "control": control,
                "last_rollout_loss": float(np.mean(history["loss"][-25:])),
@@ -611,6 +643,10 @@ def main(argv: list[str] | None = None) -> int:
                          "before a reach (see --reach-before) and run --steps frames through the hold")
     ap.add_argument("--reach-before", type=int, nargs=2, default=(5, 30), metavar=("MIN", "MAX"),
                     help="with --controlnet-loop: windows start this many frames before the reach")
+    ap.add_argument("--transition-oversample", type=float, default=1.0,
+                    help="draw windows with a sit-down or stand-up this many times as often, and half of the "
+                         "teacher-forced frames from them (1: uniform)")
+    ap.add_argument("--teacher-weight", type=float, default=0.5, help="weight of the teacher-forced term")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     ap.add_argument("--tiny", action="store_true", help="the base run was trained with --tiny")
     args = ap.parse_args(argv)
@@ -621,7 +657,8 @@ def main(argv: list[str] | None = None) -> int:
                      sequences=args.sequences, lr=args.lr, batch=args.batch, palm_weight=args.palm_weight,
                      contact_shift=args.contact_shift, pelvis_weight=args.pelvis_weight,
                      tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None,
-                     controlnet_loop=args.controlnet_loop, reach_before=tuple(args.reach_before))
+                     controlnet_loop=args.controlnet_loop, reach_before=tuple(args.reach_before),
+                     transition_oversample=args.transition_oversample, teacher_weight=args.teacher_weight)
     print(f"exported {path}")
     return 0
 

@@ -73,7 +73,7 @@ def test_sensors_module_is_numpy_only(module: ModuleType) -> None:
     names |= {n.module.split(".")[0] for n in ast.walk(tree)
               if isinstance(n, ast.ImportFrom) and n.module and n.level == 0}
     assert not names & {"bpy", "mathutils", "torch", "trimesh", "scipy"}, names
-    assert names <= {"__future__", "math", "time", "collections", "numpy"}, names
+    assert names <= {"__future__", "math", "time", "collections", "os", "concurrent", "numpy"}, names
 
 
 def test_posed_sdf_is_world_space(armchair: tuple[Chair, MeshField]) -> None:

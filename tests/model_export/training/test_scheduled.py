@@ -60,9 +60,11 @@ def test_the_controlnet_loop_fine_tune_trains_on_tiny_data(tiny_model_file: Path
     start before a reach, PoseNet's weights move, ControlNet's do not, the export loads."""
     capture = tiny_model_file.parent.parent / "capture"
     out = S.fine_tune(capture, tiny_model_file, tmp_path / "run", steps=12, windows=4, batch=2, sequences=8,
-                      tiny=True, controlnet_loop=True, reach_before=(2, 10), log=lambda *_: None)
+                      tiny=True, controlnet_loop=True, reach_before=(2, 10), transition_oversample=3.0,
+                      log=lambda *_: None)
     summary = json.loads((tmp_path / "run" / "scheduled.summary.json").read_text())
     assert summary["controlnet_loop"] is True and np.isfinite(summary["last_rollout_loss"])
+    assert summary["transition_oversample"] == 3.0
     assert np.isfinite(summary["last_hold_cm"]) and summary["last_palm_cm"] > 0
     before, after = load_models(tiny_model_file), load_models(out)
     x = np.random.default_rng(1).normal(0, 1, (3, F.POSENET_INPUT.size)) * 0.1 + before.posenet.norm.x_mean
@@ -105,3 +107,20 @@ def test_fk_of_the_networks_rotations_poses_the_body_as_the_run_time() -> None:
     np.testing.assert_allclose(S.fk_palms(j2, pos, offsets)[0].numpy(), palms_world[1], atol=1e-5)
     # The palm of J's own positions is the same here (recorded J is FK); PoseNet's is not.
     assert np.abs(blocks[0].reshape(22, 12)[:, :3] - blocks[1].reshape(22, 12)[:, :3]).max() > 0.05
+
+
+def test_transition_frames_cover_a_sit_down_and_stop_at_the_sequence() -> None:
+    """Inside the sit segment a moving pelvis marks a transition, widened by TRANSITION_PAD frames
+    but never into the next sequence; a seated body (sit phase on, pelvis still) and a walking one
+    (pelvis bobbing, sit phase 0) are not transitions."""
+    n = 100
+    x = np.zeros((n, F.POSENET_INPUT.size))
+    x[20:70, S.PHI_IN] = np.linspace(0.01, 0.99, 50)       # the sit segment
+    x[30:35, S.PELVIS_VZ] = -0.5                              # sitting down
+    x[5:15, S.PELVIS_VZ] = 0.3                                # walking: sit phase 0
+    follows = np.ones(n, bool)
+    follows[40] = False                                       # a new sequence starts at frame 40
+    got = S.transition_frames(x, follows)
+    want = np.zeros(n, bool)
+    want[30 - S.TRANSITION_PAD:40] = True
+    assert np.array_equal(got, want)
