@@ -477,12 +477,18 @@ def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, l
                  foot_z: float) -> tuple[np.ndarray, np.ndarray]:
     """Where a foot that is not pinned crosses the other one near the floor (the networks' steps
     in a turn), move it sideways to its own side (a foot in the air may move; a raised, crossed
-    leg is a pose and is left alone). Returns the targets and weights with those frames added."""
+    leg is a pose and is left alone). Returns the targets and weights with those frames added.
+
+    The shift is continuous through the pins: a pin the shifted foot lands on takes the shift it
+    landed with for its whole stretch (so it does not slide), and the foot leaving it eases from
+    there to the shift it needs next. Ending the shift where a pin began put the foot back in one frame: 26 cm at
+    heldout_009's frame 107, 230 m/s² (session 8)."""
     feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
     heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
     held = np.where((weights > 1e-4)[..., None], targets, feet)
     low = (held[..., 2] < foot_z + SWING_LOW).all(1)
     out_t, out_w = targets.copy(), weights.copy()
+    t = len(joints)
     for f, sign in ((0, 1.0), (1, -1.0)):
         sep = _separation(held, heel, left, f, sign)
         free = weights[:, f] <= 1e-4
@@ -494,10 +500,23 @@ def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, l
         w = _ease(bad.astype(float), FOOT_BLEND)
         # The shift spreads over the eased frames (largest need nearby), so the foot moves smoothly.
         need = np.maximum.reduce([np.roll(need, k) for k in range(-FOOT_BLEND - 4, FOOT_BLEND + 5)])
-        swing = feet[:, f] + (need * sign)[:, None] * left
-        use = free & (w > 1e-4)
-        out_t[use, f] = swing[use]
-        out_w[use, f] = w[use]
+        shift = np.where(free[:, None], (w * need * sign)[:, None] * left, 0.0)
+        shift[:, 2] = 0.0
+        for a, b in _runs(~free):
+            entry = shift[a - 1].copy() if a > 0 else np.zeros(3)
+            shift[a:b] = entry
+            for k in range(b, min(t, b + 2 * FOOT_BLEND)):     # leaving it: from the pin's shift
+                if not free[k]:
+                    break
+                r = smoothstep((k - b + 1) / (2 * FOOT_BLEND + 1))
+                shift[k] = (1.0 - r) * entry + r * shift[k]
+        moved = np.linalg.norm(shift, axis=-1) > 1e-6
+        if not moved.any():
+            continue
+        ball = feet[moved, f]
+        pinned = weights[moved, f, None]
+        out_t[moved, f] = ball + shift[moved] + np.where(pinned > 1e-4, pinned * (targets[moved, f] - ball), 0.0)
+        out_w[moved, f] = 1.0
     return out_t, out_w
 
 

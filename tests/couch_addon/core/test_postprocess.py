@@ -136,6 +136,34 @@ def test_pinned_feet_are_kept_apart_and_a_raised_leg_is_left_alone() -> None:
     assert P._separation(t, heel, left, 0, 1.0)[25] == pytest.approx(P.FEET_APART, abs=1e-9)
 
 
+
+def test_a_foot_moved_apart_in_the_air_lands_and_leaves_its_pin_without_a_jump() -> None:
+    """A swinging foot crossing the other lands crossed on a pin: the shift it swung with carries
+    into the pin for the pin's whole stretch (no sliding) and eases out after it. Ending the shift
+    where the pin began teleported the foot (26 cm in one frame at heldout_009's frame 107)."""
+    crossed = standing_clip()[2].copy()
+    left = np.tile([1.0, 0.0, 0.0], (T, 1))
+    foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    gap = _sep(crossed)[0]
+    across = np.interp(np.arange(T), [8, 18, 45, 55], [0.0, gap + 0.05, gap + 0.05, 0.0])
+    crossed[:, [J["L_Ankle"], J["L_Foot"]], 0] -= across[:, None]          # crossed over frames 18-45
+    feet = crossed[:, [J["L_Foot"], J["R_Foot"]]]
+    w = np.zeros((T, 2))
+    w[26:30, 0] = np.linspace(0.2, 0.8, 4)                                 # the left foot's pin eases in
+    w[30:40, 0] = 1.0
+    w[40:44, 0] = np.linspace(0.8, 0.2, 4)
+    w[:, 1] = 1.0                                                          # the right foot stays planted
+    targets = feet.copy()
+    t, fw = P._swing_apart(crossed, targets, w, left, foot_z)
+    final = feet[:, 0] + fw[:, 0, None] * (t[:, 0] - feet[:, 0])
+    raw_step = np.linalg.norm(np.diff(feet[:, 0], axis=0), axis=-1)
+    step = np.linalg.norm(np.diff(final, axis=0), axis=-1)
+    assert step.max() <= raw_step.max() + 0.02, (step.max(), raw_step.max())   # no jump
+    assert np.ptp(final[30:40], axis=0).max() < 1e-9                      # pinned: it does not slide
+    heel = feet - crossed[:, [J["L_Ankle"], J["R_Ankle"]]]
+    held = np.stack([final, feet[:, 1]], 1)
+    assert P._separation(held, heel, left, 0, 1.0)[22] > 0.0              # the swing is uncrossed
+
 def test_a_foot_turned_away_from_the_hips_pivots_back() -> None:
     local, pelvis, joints = standing_clip()
     glob = forward_kinematics(local, pelvis, BODY.offsets)[0].copy()
