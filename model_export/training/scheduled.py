@@ -219,12 +219,14 @@ TRANSITION_SPEED = 0.1     # m/s: the pelvis rises or sinks faster than this ins
 TRANSITION_PAD = 15        # frames either side: the trunk leans before the pelvis moves
 
 
-def transition_frames(x: np.ndarray, follows: np.ndarray) -> np.ndarray:
+def transition_frames(x: np.ndarray, follows: np.ndarray, kind: str = "both") -> np.ndarray:
     """(N,) the frames of a sit-down or stand-up (raw features): inside the sit segment with the
-    pelvis moving vertically, widened by TRANSITION_PAD frames within the sequence. A stand-up is 1 s
+    pelvis moving vertically (`kind` "stand_up": rising only), widened by TRANSITION_PAD frames
+    within the sequence. A stand-up is 1 s
     of a 17 s take, so drawn uniformly it is 2-3 % of the frames; its lean was not learned (issue 12:
     teacher-forced, one frame ahead, the shipped file's stand-up peak lean was 13 degrees short)."""
-    core = (x[:, PHI_IN] > 0) & (np.abs(x[:, PELVIS_VZ]) > TRANSITION_SPEED)
+    vz = x[:, PELVIS_VZ] if kind == "stand_up" else np.abs(x[:, PELVIS_VZ])
+    core = (x[:, PHI_IN] > 0) & (vz > TRANSITION_SPEED)
     seq = np.cumsum(~follows)                                   # sequence number of every frame
     out = core.copy()
     for shift in range(1, TRANSITION_PAD + 1):
@@ -239,7 +241,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
               contact_shift: float = 0.12, pelvis_weight: float = 1.0, seed: int = 0, tiny: bool = False,
               control: str = "couch", features: Path | None = None, controlnet_loop: bool = False,
               reach_before: tuple[int, int] = (5, 30), transition_oversample: float = 1.0,
-              log=print) -> Path:
+              transitions: str = "both", log=print) -> Path:
     """Fine-tune BASE's PoseNet on `windows` rollout windows; export OUT/couch_models.npz."""
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -278,7 +280,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     weights = np.where(has_contact, contact_oversample, 1.0)
     # Sit-downs and stand-ups drawn `transition_oversample` times as often, in the rollout windows
     # and in the teacher-forced frames (half of those from transitions when oversampled).
-    transition = transition_frames(x, consecutive(x, y))
+    transition = transition_frames(x, consecutive(x, y), transitions)
     tsum = np.concatenate([[0], np.cumsum(transition)])
     has_transition = (tsum[np.minimum(starts + steps, len(x))] - tsum[starts]) > 0
     weights = weights * np.where(has_transition, transition_oversample, 1.0)
@@ -362,7 +364,7 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     summary = {"base": str(base), "others": str(others or base), "steps": steps, "windows": windows,
                "sequences": sequences, "palm_weight": palm_weight, "teacher_weight": teacher_weight,
                "contact_shift": contact_shift, "pelvis_weight": pelvis_weight, "controlnet_loop": controlnet_loop,
-               "transition_oversample": transition_oversample,
+               "transition_oversample": transition_oversample, "transitions": transitions,
                "reach_before": list(reach_before) if controlnet_loop else None,
                "seconds": round(time.time() - t0, 1), "control": control,
                "last_rollout_loss": float(np.mean(history["loss"][-25:])),
@@ -646,6 +648,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--transition-oversample", type=float, default=1.0,
                     help="draw windows with a sit-down or stand-up this many times as often, and half of the "
                          "teacher-forced frames from them (1: uniform)")
+    ap.add_argument("--transitions", choices=("both", "stand_up"), default="both",
+                    help="which transitions --transition-oversample draws more often")
     ap.add_argument("--teacher-weight", type=float, default=0.5, help="weight of the teacher-forced term")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     ap.add_argument("--tiny", action="store_true", help="the base run was trained with --tiny")
@@ -658,7 +662,8 @@ def main(argv: list[str] | None = None) -> int:
                      contact_shift=args.contact_shift, pelvis_weight=args.pelvis_weight,
                      tiny=args.tiny, control=args.control, features=Path(args.features) if args.features else None,
                      controlnet_loop=args.controlnet_loop, reach_before=tuple(args.reach_before),
-                     transition_oversample=args.transition_oversample, teacher_weight=args.teacher_weight)
+                     transition_oversample=args.transition_oversample, transitions=args.transitions,
+                     teacher_weight=args.teacher_weight)
     print(f"exported {path}")
     return 0
 

@@ -124,3 +124,7 @@ def test_transition_frames_cover_a_sit_down_and_stop_at_the_sequence() -> None:
     want = np.zeros(n, bool)
     want[30 - S.TRANSITION_PAD:40] = True
     assert np.array_equal(got, want)
+    assert not S.transition_frames(x, follows, "stand_up").any()      # sinking is no stand-up
+    x[60:64, S.PELVIS_VZ] = 0.4                                        # standing up
+    rising = S.transition_frames(x, follows, "stand_up")
+    assert np.array_equal(np.flatnonzero(rising), np.arange(60 - S.TRANSITION_PAD, 64 + S.TRANSITION_PAD))
