@@ -113,7 +113,12 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
     networks move a labelled foot more than REPLANT from its pin (pulling the feet back under the
     body to stand up), the pin eases out, the foot follows them for 2 FOOT_BLEND frames and is
     pinned anew: holding it would leave the feet half a metre in front of a standing body. Only
-    while the pelvis moves (REPLANT_PELVIS_SPEED): a still, seated body keeps its feet pinned."""
+    while the pelvis moves (REPLANT_PELVIS_SPEED): a still, seated body keeps its feet pinned.
+
+    Two pins of one foot closer than 2 FOOT_BLEND free frames share the gap (the first eases out
+    over its first half, the next in over the rest): overlapping, the next pin's ease-in took the
+    frames of the last one's ease-out and the foot jumped 55 cm to its next spot in one frame (a
+    4-frame step of the networks' in a turn; 526 m/s² in one of 120 evaluation clips, session 9)."""
     t = len(joints)
     targets = np.zeros((t, 2, 3))
     weights = np.zeros((t, 2))
@@ -121,6 +126,7 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
     for f, leg in enumerate(LEGS):
         j = JOINT_INDEX[leg[3]]
         on = np.asarray(foot_contact[:, f], bool)
+        pins: list[tuple[int, int, np.ndarray]] = []      # (first frame, first frame after, spot)
         k = 0
         while k < t:
             if not on[k]:
@@ -132,14 +138,19 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
             while end < t and on[end] and (np.linalg.norm(joints[end, j, :2] - spot[:2]) < REPLANT
                                            or pelvis_speed[end] < REPLANT_PELVIS_SPEED):
                 end += 1
+            pins.append((k, end, spot))
             drifted = end < t and on[end]
-            lo, hi = max(0, k - FOOT_BLEND), min(t, end + FOOT_BLEND)
+            k = end + 2 * FOOT_BLEND + 2 if drifted else end  # re-plant after a short free stretch
+        for i, (k, end, spot) in enumerate(pins):
+            gap_before = k - pins[i - 1][1] if i > 0 else FOOT_BLEND * 2
+            gap_after = pins[i + 1][0] - end if i + 1 < len(pins) else FOOT_BLEND * 2
+            lo = max(0, k - min(FOOT_BLEND, gap_before // 2))
+            hi = min(t, end + min(FOOT_BLEND, gap_after - gap_after // 2))
             targets[lo:hi, f] = spot
             frames = np.arange(lo, hi)
             ramp = np.minimum(np.clip((frames - lo + 1) / (k - lo + 1), 0, 1),
                               np.clip((hi - frames) / (hi - end + 1), 0, 1))
             weights[lo:hi, f] = np.maximum(weights[lo:hi, f], smoothstep(ramp))
-            k = end + 2 * FOOT_BLEND + 2 if drifted else end  # re-plant after a short free stretch
     return targets, weights
 
 

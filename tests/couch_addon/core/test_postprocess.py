@@ -208,6 +208,23 @@ def test_a_foot_pulled_back_to_stand_up_is_planted_anew(pelvis_moves: bool) -> N
         assert np.allclose(targets[:, 0, :2], first) and np.all(w[:, 0] == 1.0)          # a still body keeps it
 
 
+def test_two_pins_of_a_foot_a_short_step_apart_do_not_make_it_jump() -> None:
+    """A foot planted, then swung 50 cm in 4 free frames and planted again (the networks' fast step
+    in a turn): the locked ball moves at most twice the swing's own step per frame. The next pin's
+    ease-in used to take the frames of the last one's ease-out, and the foot went 45 cm in one frame."""
+    joints = standing_clip()[2].copy()
+    swing = np.clip((np.arange(T) - 30) / 4, 0, 1) * 0.5
+    joints[:, J["L_Foot"], 0] += swing
+    contact = np.ones((T, 2), bool)
+    contact[30:34, 0] = False
+    targets, w = P.foot_targets(joints, contact, BODY.rest_joints[J["L_Foot"], 2])
+    raw = joints[:, J["L_Foot"], :2]
+    ball = raw + w[:, 0, None] * (targets[:, 0, :2] - raw)
+    step = np.linalg.norm(np.diff(ball, axis=0), axis=-1)
+    assert step.max() <= 2 * 0.5 / 4
+    assert np.allclose(ball[:30], raw[0]) and np.allclose(ball[34:], raw[-1])      # planted on both sides
+
+
 def test_push_out_lifts_points_inside_a_surface_and_leaves_the_rest() -> None:
     """The lock never pins a palm inside the chair: points closer than the radius to a box's
     surface (or inside it) go out along the field's normal to exactly the radius."""
