@@ -473,7 +473,7 @@ def evaluate(capture: Path, out: Path, n: int, model_path: Path, baseline_path: 
         m.update({f"baseline_{k}": v for k, v in
                   control_response_surface(load_models(baseline_path), test, fields, response_scenes).items()})
     m.update(contactnet_figures(load_models(model_path), seqs, contactnet_chairs, seed))
-    m["motion_quality"] = motion_report.evaluate_section(ours["rows"])
+    m["motion_quality"] = motion_report.evaluate_section(ours["rows"], [sc["chair"].chair_id for sc in test])
     m["seconds"] = round(time.time() - t0, 1)
     (out / "metrics.json").write_text(json.dumps(m, indent=1))
     ap_curve_png(curves, out / "ap_curve.png")

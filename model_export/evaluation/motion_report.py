@@ -270,8 +270,31 @@ def scene_quality(joints: np.ndarray, body: Any, chair: Any, events: np.ndarray,
     return clip_quality(joints, 30.0, body.height, sdf, ev, real_figures()[1])
 
 
-def evaluate_section(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """For metrics.json: per group (raw, lock, real takes) each figure's [min, max] over clips."""
+# The figures whose worst clip `evaluate` names, and which end is worse: a defect grows ("max") or
+# a posture falls short ("min": straight elbows, feet close together, an upright transition).
+WORST = (("pop_frames", "max"), ("acc_peak_core", "max"), ("acc_peak_feet", "max"),
+         ("sit_down_lean_deg", "min"), ("stand_up_lean_deg", "min"), ("min_elbow_flexion_deg", "min"),
+         ("ankle_cross_frames", "max"), ("planted_speed_p95_cms", "max"), ("foot_below_floor_cm", "max"),
+         ("seat_sinking_cm", "max"), ("knee_foot_penetration_cm", "max"), ("hand_penetration_cm", "max"))
+
+
+def worst_clips(clips: list[dict[str, Any]], names: list[str]) -> dict[str, dict[str, Any]]:
+    """Per WORST figure, the clip where it is worst: {"clip": index, "name", "value"}; a figure no
+    clip has (no stand-up in any clip) is left out."""
+    out = {}
+    for key, how in WORST:
+        vals = [(v[0] if how == "max" else v[-1], k) for k, c in enumerate(clips)
+                if (v := sorted(_values([c], key), reverse=how == "max"))]
+        if vals:
+            value, k = (max if how == "max" else min)(vals)
+            out[key] = {"clip": k, "name": names[k], "value": value}
+    return out
+
+
+def evaluate_section(rows: list[dict[str, Any]], names: list[str] | None = None) -> dict[str, Any]:
+    """For metrics.json: per group (raw, lock, real takes) each figure's [min, max] over clips; with
+    `names` (one per row: which scene), also every clip's own figures and the worst clip of each
+    figure, so a defect in a range can be found and replayed (`evaluate.scenes` rebuilds scene k)."""
     real, thr = real_figures()
     groups = {"ours (raw)": [r["quality"] for r in rows if "quality" in r],
               "ours + lock": [r["quality_locked"] for r in rows if "quality_locked" in r]}
@@ -280,13 +303,29 @@ def evaluate_section(rows: list[dict[str, Any]]) -> dict[str, Any]:
     for name, clips in groups.items():
         out["groups"][name] = {key: ([min(v), max(v)] if (v := _values(clips, key)) else None)
                                for _, key, _ in COLUMNS}
+    if names is not None:
+        out["clips"] = [{"clip": k, "name": names[k], "raw": r.get("quality"), "lock": r.get("quality_locked")}
+                        for k, r in enumerate(rows)]
+        out["worst"] = {g: worst_clips(groups[g], names) for g in ("ours (raw)", "ours + lock")
+                        if len(groups[g]) == len(names)}
     return out
 
 
 def evaluate_md(section: dict[str, Any]) -> str:
     """evaluate's report.md section from `evaluate_section`'s dict."""
     groups = {name: [{k: v for k, v in figs.items() if v is not None}] for name, figs in section["groups"].items()}
-    return summary_md(groups, section["pop_threshold"])
+    md = summary_md(groups, section["pop_threshold"])
+    worst = section.get("worst") or {}
+    if worst:
+        labels = {key: label for label, key, _ in COLUMNS}
+        cols = list(worst)
+        keys = [k for k, _ in WORST if any(k in worst[g] for g in cols)]
+        md += ("\nWorst clip of each figure (scene index and chair; `metrics.json` has every clip's figures):\n\n"
+               "| figure | " + " | ".join(cols) + " |\n|---|" + "---|" * len(cols) + "\n")
+        for key in keys:
+            cells = [f"{w['value']:.1f} (#{w['clip']} {w['name']})" if (w := worst[g].get(key)) else "–" for g in cols]
+            md += f"| {labels[key]} | " + " | ".join(cells) + " |\n"
+    return md
 
 
 def write_report(out: Path, groups: dict[str, list[dict[str, Any]]], threshold: float) -> None:

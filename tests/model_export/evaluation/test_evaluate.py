@@ -55,6 +55,15 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
     quality = m["motion_quality"]["groups"]
     assert quality["ours + lock"]["min_elbow_flexion_deg"][0] >= 10.0
     assert "Motion quality" in (tmp_path / "report.md").read_text()
+    # Every clip's own figures, and the worst clip of a figure is the one whose figure ends the range.
+    clips = saved["motion_quality"]["clips"]
+    assert [c["clip"] for c in clips] == [0, 1, 2]
+    worst = saved["motion_quality"]["worst"]["ours + lock"]["acc_peak_feet"]
+    assert worst["value"] == quality["ours + lock"]["acc_peak_feet"][1]
+    assert clips[worst["clip"]]["lock"]["acc_peak_feet"] == worst["value"]
+    elbow = saved["motion_quality"]["worst"]["ours (raw)"]["min_elbow_flexion_deg"]
+    assert elbow["value"] == quality["ours (raw)"]["min_elbow_flexion_deg"][0]
+    assert "Worst clip of each figure" in (tmp_path / "report.md").read_text()
     assert 0 <= m["sit_success"] <= 100 and m["gt_sit_success"] == 100.0
     assert m["ap3"] <= m["ap5"] <= m["ap7"] <= m["ap9"]
     assert m["apd_approach"] > 0 and m["gt_apd_sit"] > 0
