@@ -256,6 +256,8 @@ def control_response(models: Models, test: list[dict[str, Any]], fields: dict[st
     """The palm's response to a shift of its contact (see the module docstring): mean, per axis,
     and the same from the hold positions (`control_response_hold`)."""
     per_axis: dict[str, list[float]] = {"x": [], "y": [], "z": []}
+    # z split by direction: a raised contact is in the air, a lowered one often under the surface.
+    vertical: dict[str, list[float]] = {"z_up": [], "z_down": [], "hold_z_up": [], "hold_z_down": []}
     hold: list[float] = []
     with_contacts = [sc for sc in test if not np.isnan(sc["contacts"][:, 0]).all()][:scenes_used]
     for sc in with_contacts:
@@ -272,13 +274,18 @@ def control_response(models: Models, test: list[dict[str, Any]], fields: dict[st
                 for h in hands:
                     gain = closest_approach(shifted[:, h], moved[h]) - closest_approach(base[:, h], moved[h])
                     per_axis[name].append(float(gain @ delta / shift ** 2))
+                    if name == "z":
+                        vertical["z_up" if sign > 0 else "z_down"].append(per_axis[name][-1])
                     held = hold_frames(base[:, h], sc["contacts"][h])
                     if held is not None:
                         gain = (shifted[held, h] - base[held, h]).mean(0)
                         hold.append(float(gain @ delta / shift ** 2))
+                        if name == "z":
+                            vertical["hold_z_up" if sign > 0 else "hold_z_down"].append(hold[-1])
     allv = [v for vs in per_axis.values() for v in vs]
     return {"control_response": float(np.mean(allv)) if allv else float("nan"),
-            **{f"control_response_{k}": float(np.mean(v)) if v else float("nan") for k, v in per_axis.items()},
+            **{f"control_response_{k}": float(np.mean(v)) if v else float("nan")
+               for k, v in (per_axis | vertical).items()},
             "control_response_hold": float(np.mean(hold)) if hold else float("nan"),
             "control_response_hands": len(allv) // 6}
 
@@ -515,11 +522,14 @@ def report_md(m: dict[str, Any]) -> str:
         f"Shifting the given contacts by {100 * CONTROL_SHIFT:.0f} cm (x, y, z, both signs; "
         f"{m['control_response_hands']} hands) moves the raw palm's closest approach by "
         f"{m['control_response']:.2f} of the shift (x {m['control_response_x']:.2f}, y {m['control_response_y']:.2f}, "
-        f"z {m['control_response_z']:.2f}; 0 = ignores the contact, 1 = follows it)"
+        f"z {m['control_response_z']:.2f}: raised {m.get('control_response_z_up', float('nan')):.2f}, "
+        f"lowered {m.get('control_response_z_down', float('nan')):.2f}; 0 = ignores the contact, 1 = follows it)"
         + (f"; baseline {m['baseline_control_response']:.2f}." if m.get("baseline_control_response") is not None
            else "."), "",
         f"Measured on the hold positions instead (the palm on the frames the unshifted palm holds its contact): "
-        f"{m.get('control_response_hold', float('nan')):.2f}"
+        f"{m.get('control_response_hold', float('nan')):.2f} (z raised "
+        f"{m.get('control_response_hold_z_up', float('nan')):.2f}, lowered "
+        f"{m.get('control_response_hold_z_down', float('nan')):.2f})"
         + (f"; baseline {m['baseline_control_response_hold']:.2f}."
            if m.get("baseline_control_response_hold") is not None else "."), "",
         f"Contacts moved {100 * CONTROL_SHIFT:.0f} cm along the chair's surface instead (both tangents, both ways, "

@@ -45,8 +45,12 @@ def test_evaluate_writes_every_figure(capture: Path, tmp_path: Path) -> None:
                 "gt_apd_sit", "sit_success", "contactnet_apd_cm", "gt_contact_apd_cm", "contactnet_min_dist_cm",
                 "penetration_cm", "gt_penetration_cm", "foot_skate_cms", "gt_foot_skate_cms", "sequences",
                 "control_response", "control_response_hold", "lock_added_lean_deg_max",
-                "contactnet_min_dist_dense_cm", "gt_contact_min_dist_dense_cm"):
+                "contactnet_min_dist_dense_cm", "gt_contact_min_dist_dense_cm",
+                "control_response_z_up", "control_response_z_down", "control_response_hold_z_up",
+                "control_response_hold_z_down"):
         assert key in saved, key
+    # The z figure is the mean of its two directions (as many raised as lowered contacts).
+    assert m["control_response_z"] == pytest.approx(0.5 * (m["control_response_z_up"] + m["control_response_z_down"]))
     assert saved["sequences"] == 3 and saved["baseline_contact_distance_cm"] is None
     # Locked palms rest a palm radius (2.2-2.7 cm for these bodies) above their contacts. The raw
     # palms are not compared: the capture puts the palm on the contact point itself, and since the
