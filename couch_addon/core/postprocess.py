@@ -493,20 +493,22 @@ def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, l
     The shift is continuous through the pins: a pin the shifted foot lands on takes the shift it
     landed with for its whole stretch (so it does not slide), and the foot leaving it eases from
     there to the shift it needs next. Ending the shift where a pin began put the foot back in one frame: 26 cm at
-    heldout_009's frame 107, 230 m/s² (session 8)."""
+    heldout_009's frame 107, 230 m/s² (session 8). A foot easing in or out of a pin counts as
+    swinging, measured where the lock puts it (the blend of pin and networks' foot): only fully free
+    feet did, and 16 of 120 evaluation clips crossed in those blends (1 now, session 9)."""
     feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
     heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
-    held = np.where((weights > 1e-4)[..., None], targets, feet)
+    held = feet + weights[..., None] * (targets - feet)        # where the lock puts each ball
     low = (held[..., 2] < foot_z + SWING_LOW).all(1)
     out_t, out_w = targets.copy(), weights.copy()
     t = len(joints)
     for f, sign in ((0, 1.0), (1, -1.0)):
         sep = _separation(held, heel, left, f, sign)
-        free = weights[:, f] <= 1e-4
+        free = weights[:, f] < 1.0 - 1e-4                       # swinging, or easing in or out of a pin
         bad = free & low & (sep < FEET_APART)
         if not bad.any():
             continue
-        both_free = free & (weights[:, 1 - f] <= 1e-4)      # both swinging: each moves half the way
+        both_free = free & (weights[:, 1 - f] < 1.0 - 1e-4)  # both swinging: each moves half the way
         need = np.where(bad, (FEET_APART - sep) * np.where(both_free, 0.5, 1.0), 0.0)
         w = _ease(bad.astype(float), FOOT_BLEND)
         # The shift spreads over the eased frames (largest need nearby), so the foot moves smoothly.

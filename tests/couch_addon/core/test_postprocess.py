@@ -164,6 +164,30 @@ def test_a_foot_moved_apart_in_the_air_lands_and_leaves_its_pin_without_a_jump()
     held = np.stack([final, feet[:, 1]], 1)
     assert P._separation(held, heel, left, 0, 1.0)[22] > 0.0              # the swing is uncrossed
 
+def test_a_foot_easing_out_of_its_pin_does_not_cross_the_other() -> None:
+    """While a foot eases out of its pin it is a blend of the pin and the networks' foot; where the
+    networks' foot crosses the other one, the blend crosses too and must be moved apart like a swing
+    (only fully free feet were: 6 crossed frames in an evaluation clip whose raw feet never cross)."""
+    crossed = standing_clip()[2].copy()
+    left = np.tile([1.0, 0.0, 0.0], (T, 1))
+    foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    gap = _sep(crossed)[0]
+    across = np.interp(np.arange(T), [28, 34], [0.0, gap + 0.05])
+    targets = crossed[:, [J["L_Foot"], J["R_Foot"]]].copy()                 # the pins: where the feet stood
+    crossed[:, [J["L_Ankle"], J["L_Foot"]], 0] -= across[:, None]          # the left foot steps across
+    feet = crossed[:, [J["L_Foot"], J["R_Foot"]]]
+    w = np.zeros((T, 2))
+    w[:30, 0] = 1.0
+    w[30:34, 0] = np.linspace(0.8, 0.2, 4)                                 # its pin eases out
+    w[:, 1] = 1.0                                                          # the right foot stays planted
+    t, fw = P._swing_apart(crossed, targets, w, left, foot_z)
+    final = feet[:, 0] + fw[:, 0, None] * (t[:, 0] - feet[:, 0])
+    heel = feet - crossed[:, [J["L_Ankle"], J["R_Ankle"]]]
+    held = np.stack([final, targets[:, 1]], 1)
+    sep = P._separation(held, heel, left, 0, 1.0)
+    assert sep[28:].min() > 0.0, sep[28:40]                               # never on the other side
+
+
 def test_a_foot_turned_away_from_the_hips_pivots_back() -> None:
     local, pelvis, joints = standing_clip()
     glob = forward_kinematics(local, pelvis, BODY.offsets)[0].copy()
