@@ -7,7 +7,8 @@ Test scenes: held-out chairs with the contacts, bodies and chairs of the capture
 sequences, random start positions 2-3.5 m away facing roughly towards the chair, 16 s each.
 Every figure is computed by the same code on the synthesis and on the ground-truth capture:
 - distance to contact: per hand with a contact, the closest the palm gets (cm); AP@k the share
-  closer than k cm; raw networks (contact lock off) and with the lock;
+  closer than k cm; raw networks (contact lock off) and with the lock as Bake runs it
+  (`rollout.finish_motion`: palms, feet, seat lift; the networks' own seated pose);
 - APD: mean pairwise distance of per-frame J vectors (the PoseNet J block: root-relative joint
   positions, 6D rotations, velocities) over 1,500 frames drawn from all sequences, for approach
   (before the sit-down starts) and sit (from then on) frames;
@@ -57,9 +58,9 @@ from couch_addon.core.contact_density import project_to_surface
 from couch_addon.core.labels import FOOT_HEIGHT_MARGIN
 from couch_addon.core.mesh_field import MeshField
 from couch_addon.core.nets import Models, load_models
-from couch_addon.core.postprocess import contact_weights, lock_contacts
+from couch_addon.core.postprocess import contact_weights
 from couch_addon.core.procedural_chairs import _finish, build_chair, chair_by_id, sample_spec, world_to_chair
-from couch_addon.core.rollout import make_scene, rollout, sample_contacts, sit_phase
+from couch_addon.core.rollout import finish_motion, make_scene, rollout, sample_contacts, sit_phase
 from couch_addon.core.skeleton import Body, forward_kinematics, quat_to_matrix, yaw_of_direction
 from model_export.data.capture_format import events, load_sequence, read_index
 from model_export.data.capture_report import chair_sdfs
@@ -155,8 +156,10 @@ def run_model(models: Models, test: list[dict[str, Any]], fields: dict[str, Mesh
         jv["approach"].append(v[:sit0])
         jv["sit"].append(v[sit0:])
         if lock:
+            # The lock as Bake runs it (palms, feet near the floor, the seat lift, the feet out of the
+            # chair), on the networks' own seated pose: the figures say what an artist gets.
             w = contact_weights(j, out["hand_phase"], sc["contacts"], sit_phase(out))
-            _, lj = lock_contacts(out["local_rot"], j[:, 0], body, sc["contacts"], w, out["labels"][:, 3:5] > 0.5)
+            lj = finish_motion(out, body, scene, frames, contact_lock=True, style="network").joints
             locked.append(metrics.contact_distances(lj, sc["contacts"]) * 100)
             rows[-1]["lock_lean"] = lock_added_lean(j, lj, w)
             rows[-1]["quality_locked"] = motion_report.scene_quality(lj, body, chair, out["events"])
