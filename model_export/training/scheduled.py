@@ -68,7 +68,7 @@ AUX_ACTIVE, AUX_REACH, AUX_PHASE = slice(12, 14), slice(14, 16), slice(16, 18)
 def window_starts(x: np.ndarray, y: np.ndarray, steps: int) -> np.ndarray:
     """Indices i where samples i .. i+steps-1 are consecutive frames of one sequence (sample k+1's
     J input is sample k's J target, which holds exactly inside a sequence)."""
-    follows = np.all(np.abs(y[:-1, J_OUT] - x[1:, J_IN]) < 1e-4, axis=1)
+    follows = consecutive(x, y)[1:]                     # follows[i]: sample i+1 follows sample i
     run = np.zeros(len(x), np.int64)
     for i in range(len(follows) - 1, -1, -1):
         run[i] = run[i + 1] + 1 if follows[i] else 0
@@ -206,11 +206,15 @@ def keep_control_out_of_dropout(model: torch.nn.Module) -> None:
     model.dropout = KeepControl()
 
 
+def windows_with(frames: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarray:
+    """Which windows (frames starts .. starts + steps - 1) contain a frame marked in `frames` (N,)."""
+    csum = np.concatenate([[0], np.cumsum(frames.astype(np.int64))])
+    return (csum[starts + steps] - csum[starts]) > 0
+
+
 def contact_windows(aux: np.ndarray, starts: np.ndarray, steps: int) -> np.ndarray:
     """Which windows contain a frame where a hand is on (reaching, holding, releasing)."""
-    on = aux[:, AUX_REACH].any(1).astype(np.int64)
-    csum = np.concatenate([[0], np.cumsum(on)])
-    return (csum[starts + steps] - csum[starts]) > 0
+    return windows_with(aux[:, AUX_REACH].any(1), starts, steps)
 
 
 PHI_IN = F.POSENET_INPUT.slice("Phi").start                       # the sit phase PoseNet reads (0 outside)
@@ -270,8 +274,9 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     if not len(starts):
         raise SystemExit(f"no runs of {steps + 1} consecutive frames in {capture}")
     on_frame = None
+    follows = consecutive(x, y)
     if controlnet_loop:
-        starts, on_at = reach_windows(consecutive(x, y), aux, starts, reach_before)
+        starts, on_at = reach_windows(follows, aux, starts, reach_before)
         if not len(starts):
             raise SystemExit(f"no window of {steps + 1} frames starts {reach_before} frames before a reach")
         on_frame = np.zeros(len(x), np.int64)
@@ -280,9 +285,8 @@ def fine_tune(capture: Path, base: Path, out: Path, *, others: Path | None = Non
     weights = np.where(has_contact, contact_oversample, 1.0)
     # Sit-downs and stand-ups drawn `transition_oversample` times as often, in the rollout windows
     # and in the teacher-forced frames (half of those from transitions when oversampled).
-    transition = transition_frames(x, consecutive(x, y), transitions)
-    tsum = np.concatenate([[0], np.cumsum(transition)])
-    has_transition = (tsum[np.minimum(starts + steps, len(x))] - tsum[starts]) > 0
+    transition = transition_frames(x, follows, transitions)
+    has_transition = windows_with(transition, starts, steps)
     weights = weights * np.where(has_transition, transition_oversample, 1.0)
     weights /= weights.sum()
     transition_idx = np.flatnonzero(transition)
