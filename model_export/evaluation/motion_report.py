@@ -283,10 +283,10 @@ def worst_clips(clips: list[dict[str, Any]], names: list[str]) -> dict[str, dict
     clip has (no stand-up in any clip) is left out."""
     out = {}
     for key, how in WORST:
-        vals = [(v[0] if how == "max" else v[-1], k) for k, c in enumerate(clips)
-                if (v := sorted(_values([c], key), reverse=how == "max"))]
+        pick = max if how == "max" else min                  # a clip's worst value, then the worst clip
+        vals = [(pick(v), k) for k, c in enumerate(clips) if (v := _values([c], key))]
         if vals:
-            value, k = (max if how == "max" else min)(vals)
+            value, k = pick(vals)
             out[key] = {"clip": k, "name": names[k], "value": value}
     return out
 

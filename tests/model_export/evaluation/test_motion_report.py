@@ -11,7 +11,7 @@ import pytest
 
 from model_export.data.reference_mocap import reference_figures, reference_file
 from model_export.data.synth.__main__ import synthesize
-from model_export.evaluation.motion_report import clip_quality, load_clip, main
+from model_export.evaluation.motion_report import clip_quality, load_clip, main, worst_clips
 
 needs_cmu = pytest.mark.skipif(not reference_file().is_file(), reason="the CMU reference take is not here")
 
@@ -88,3 +88,15 @@ def test_the_walk_round_the_box_armchair_has_no_pop() -> None:
     (c,) = synth_clips(True, scenes=tuple(s for s in SCENES if s[0] == "heldout_005"))
     q = clip_quality(c["joints"], c["fps"], c["height"], c["sdf"], c["events"], thr)
     assert q["pop_frames"] == 0, q["acc_peak_core"]
+
+
+def test_worst_clips_take_each_clips_worst_value_in_the_figures_direction() -> None:
+    """A clip with two sit-downs counts by its more upright one (a "min" figure), a pop count by
+    the largest (a "max" one); figures no clip has are left out."""
+    clips = [{"sit_down_lean_deg": [50.0, 31.0], "pop_frames": 0.0},
+             {"sit_down_lean_deg": [40.0], "pop_frames": 2.0},
+             {"sit_down_lean_deg": [33.0, 60.0], "pop_frames": 1.0}]
+    worst = worst_clips(clips, ["a", "b", "c"])
+    assert worst["sit_down_lean_deg"] == {"clip": 0, "name": "a", "value": 31.0}
+    assert worst["pop_frames"] == {"clip": 1, "name": "b", "value": 2.0}
+    assert "stand_up_lean_deg" not in worst
