@@ -44,8 +44,8 @@ from .skeleton import (
     PARENTS,
     Body,
     facing_direction,
-    forward_kinematics_levels,
     global_to_local,
+    joint_positions,
     rot_z,
     sixd_to_matrix,
 )
@@ -172,10 +172,10 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
     clocks = [SimpleNamespace(phase=0.0, sitting=False) for _ in range(n)]
     x_lo, x_hi = _clip_bounds(models)
 
-    # The recording; while every scene runs, FK writes straight into it (glob_rot keeps all 24
-    # joints until the end).
+    # The recording; while every scene runs, the frame's rotations and FK write straight into it
+    # (glob_rot keeps all 24 joints until the end, when the local rotations follow from it).
     rec = {"joints": np.empty((n, total, 24, 3)), "glob_rot": np.empty((n, total, 24, 3, 3)),
-           "local_rot": np.empty((n, total, 24, 3, 3)), "root": per_frame.root[:, 1:total + 1],
+           "root": per_frame.root[:, 1:total + 1],
            "yaw": per_frame.yaw[:, 1:total + 1], "phase": np.empty((n, total)), "hand_phase": np.empty((n, total, 2)),
            "sitting": np.empty((n, total), bool), "labels": np.empty((n, total, F.CONTACT_LABEL_SIZE), np.float32)}
     x_static = np.empty(0)
@@ -222,7 +222,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             # history, the future from its own last plan).
             x_c = np.zeros((m, F.CONTROLNET_INPUT.size))
             rel = (hands if every else joints[sel, _HANDS]) - contacts0[sel]
-            line = np.einsum("fji,fkhj->fkhi", rot_i if every else rot_i[step], rel[:, None] * _LINE)
+            line = (rel @ (rot_i if every else rot_i[step]))[:, None] * _LINE       # in the root frame
             # (Every hand driven, the masks are all True: plain copies.)
             np.copyto(x_c[:, :42].reshape(m, 2, _KEYS, 3), line.transpose(0, 2, 1, 3),
                       where=all_active or act[:, :, None, None])
@@ -233,7 +233,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
             state = type(cstate)(ch[:, sel], cc[:, sel])
             c, state = models.controlnet.step(x_c, state)
             if not all_active:
-                c = np.where(per_frame.mask[rows, i] if every else per_frame.mask[sel, i], c, np.float32(0.0))
+                c = c * (per_frame.keep[rows, i] if every else per_frame.keep[sel, i])
             ch[:, sel], cc[:, sel] = state.h, state.c
             control[sel], has_control[sel] = c, True
             if every:
@@ -256,7 +256,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
                 c_in = np.where(fresh[:, None], control[rows], c_prev) if fresh.any() else c_prev
                 from_net = c_prev_ok | step
                 all_had_control = bool(has_control.all())
-            x[:, _XC] = c_in if all_active else np.where(per_frame.mask[rows, i], c_in, np.float32(0.0))
+            x[:, _XC] = c_in if all_active else c_in * per_frame.keep[rows, i]
             if any_active:
                 _anchor(x[:, _XC], hands, contacts0[rows], rot_i, active, from_net, all_active)
             x[:, _XC] *= per_frame.weight[rows, i][:, None]        # rollout.control_weight
@@ -273,18 +273,16 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         n_root, rot = per_frame.root[rows, i + 1], per_frame.rot[rows, i + 1]
         j = y[:, _J].reshape(a, NUM_NET_JOINTS, 12)
         pelvis = (j[:, 0, None, :3] @ np.swapaxes(rot, -1, -2))[:, 0] + n_root
-        glob = np.empty((a, 24, 3, 3))                           # the palms (22, 23) turn with the wrists
-        np.matmul(rot[:, None], sixd_to_matrix(j[:, :, 3:9]), out=glob[:, :NUM_NET_JOINTS])
+        glob = rec["glob_rot"][:, i] if direct else np.empty((a, 24, 3, 3))   # the palms (22, 23) turn
+        np.matmul(rot[:, None], sixd_to_matrix(j[:, :, 3:9]), out=glob[:, :NUM_NET_JOINTS])   # with the wrists
         glob[:, NUM_NET_JOINTS:] = glob[:, _WRISTS]
-        local = global_to_local(glob, out=rec["local_rot"][:, i] if direct else None)
         phis = y[:, _PHI]
         for kk, r in enumerate(rows_a.tolist()):              # Python ints index lists and arrays faster
             ck = clocks[r]
             ck.phase, ck.sitting = phase_clock(i, phis[kk], ck, tracks[r])
             phase[r], sitting[r] = ck.phase, ck.sitting
             lift[r] = 1.0 - ck.phase if ck.sitting else 1.0
-        g_new, j_new = forward_kinematics_levels(local, pelvis, offsets[rows],
-                                                 out=(rec["glob_rot"][:, i], rec["joints"][:, i]) if direct else None)
+        j_new = joint_positions(glob, pelvis, offsets[rows], out=rec["joints"][:, i] if direct else None)
         shift = (floor_foot[rows] - np.minimum.reduce(j_new[:, _FEET, 2], axis=1)) * lift[rows]
         j_new[..., 2] += shift[:, None]
         nj = y[:, _J]
@@ -292,14 +290,17 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         joints[rows] = j_new
         net_j[rows] = nj
         if not direct:
-            rec["joints"][rows, i], rec["glob_rot"][rows, i], rec["local_rot"][rows, i] = j_new, g_new, local
+            rec["joints"][rows, i], rec["glob_rot"][rows, i] = j_new, glob
         for key, v in (("phase", phase[rows]), ("hand_phase", new_phase), ("sitting", sitting[rows]),
                        ("labels", y[:, _LABELS])):
             rec[key][rows, i] = v
         if progress is not None and ((i + 1) % F.FPS == 0 or i + 1 == total):
             progress((i + 1) / total)
-    rec["glob_rot"] = rec["glob_rot"][:, :, :NUM_NET_JOINTS]
+    glob24 = rec["glob_rot"]
+    rec["glob_rot"] = glob24[:, :, :NUM_NET_JOINTS]
     out = [{key: np.ascontiguousarray(v[k, :f]) for key, v in rec.items()} for k, f in enumerate(frame_l)]
+    for o, g, f in zip(out, glob24, frame_l, strict=True):
+        o["local_rot"] = global_to_local(g[:f])                    # all frames at once (apply_output)
     for o, t in zip(out, tracks, strict=True):
         o["events"] = np.array([t.sit_start, t.seated, t.stand_start or -1, t.stood or -1])
     return out
@@ -332,6 +333,7 @@ class _FrameTables:
     rot: np.ndarray         # (N, T + 1, 3, 3) rot_z(yaw)
     active: np.ndarray      # (N, T + 1, 2) bool
     mask: np.ndarray        # (N, T + 1, 56) bool: C's entries of the driven hands
+    keep: np.ndarray        # the mask as float32 1 and 0: C * keep zeroes the others (faster than np.where)
     weight: np.ndarray      # (N, T + 1) rollout.control_weight
 
     @classmethod
@@ -352,7 +354,7 @@ class _FrameTables:
         for h in range(2):
             hand[h, h * 21:(h + 1) * 21] = hand[h, 42 + h * _KEYS:42 + (h + 1) * _KEYS] = True
         mask = (active[..., :, None] & hand).any(-2)
-        return cls(root, yaw, rot_z(yaw), active, mask, weight)
+        return cls(root, yaw, rot_z(yaw), active, mask, mask.astype(np.float32), weight)
 
 
 def _clip_bounds(models: Models) -> tuple[np.ndarray, np.ndarray]:

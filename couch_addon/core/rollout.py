@@ -33,6 +33,7 @@ from .skeleton import (
     facing_direction,
     forward_kinematics,
     global_to_local,
+    joint_positions,
     rot_y,
     rot_z,
     sixd_to_matrix,
@@ -403,8 +404,9 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     j = y[o.slice("J")].reshape(NUM_NET_JOINTS, 12)
     pelvis = j[0, :3] @ rot.T + root
     glob22 = rot @ sixd_to_matrix(j[:, 3:9])
-    # Pose by FK of the predicted rotations on the body's own bones: bones stay rigid, and the
-    # joints are what a rig keyed with these rotations shows. Palms (22, 23) follow the wrists.
+    # Pose by FK of the predicted rotations on the body's own bones (`joint_positions`): bones stay
+    # rigid, and the joints are what a rig keyed with these rotations shows. Palms (22, 23) follow
+    # the wrists.
     glob = np.concatenate([glob22, glob22[[PARENTS[22], PARENTS[23]]]])
     local = global_to_local(glob)
     phase, sitting = phase_clock(i, y[o.slice("Phi")], st, track)
@@ -413,7 +415,7 @@ def apply_output(i: int, st: State, y: np.ndarray, body: Body, track: Track) -> 
     # the floor, so the body is lifted (or lowered) onto it, handing over to the seat while sitting.
     # The corrected J is what is fed back, so the drift does not accumulate.
     net_j = y[o.slice("J")].copy()
-    glob, joints = forward_kinematics(local, pelvis, body.offsets)
+    joints = joint_positions(glob[None], pelvis[None], body.offsets)[0]
     feet = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
     shift = (body.rest_joints[feet[0], 2] - joints[feet, 2].min()) * ((1.0 - phase) if sitting else 1.0)
     joints = joints + np.array([0.0, 0.0, shift])          # FK commutes with moving the pelvis

@@ -168,74 +168,33 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.
     return glob_r, glob_p
 
 
-def forward_kinematics_levels(local_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray,
-                              out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """`forward_kinematics` with one numpy call per depth of the tree (8) instead of one per joint
-    (23): the same products, for the rollout's per-frame FK where the call overhead dominates.
-    Each depth's joints are a contiguous range in SMPL's order, so the products write straight into
-    views (no gathers); the bone vectors of all joints are one call once the rotations are known,
-    and the positions are one running sum along each chain from the pelvis (`np.cumsum` adds in
-    the chain's order, as the joint-by-joint sums do).
-    local_rot (B, J, 3, 3), root_pos (B, 3), offsets (B, J, 3); `out`: (B, J, 3, 3) and (B, J, 3)
-    arrays to write the result into (e.g. views of a recording)."""
-    b, n = local_rot.shape[:2]
-    if out is None:
-        glob_r, glob_p = np.empty_like(local_rot), np.empty((b, n, 3), dtype=local_rot.dtype)
-    else:
-        glob_r, glob_p = out
-    glob_r[:, 0] = local_rot[:, 0]
-    for joints, parents in _LEVELS[n]:
-        np.matmul(glob_r[:, parents], local_rot[:, joints], out=glob_r[:, joints])
-    terms = np.empty((b, n + 1, 3), dtype=glob_p.dtype)         # the pelvis, the J - 1 bones, a zero
+def joint_positions(glob_rot: np.ndarray, root_pos: np.ndarray, offsets: np.ndarray,
+                    out: np.ndarray | None = None) -> np.ndarray:
+    """The positions part of FK from known global rotations: each joint is its parent's position plus
+    the parent's global rotation applied to the joint's rest offset (the bones stay rigid). The
+    rollout gets global rotations from PoseNet, so this skips FK's joint-by-joint rotation products.
+    The bone vectors of all joints are one call and the positions one product with the tree's 0/1
+    ancestor matrix (each joint sums the pelvis and its chain's bones from the pelvis down, adding
+    exact zeros for the other joints: `forward_kinematics`' numbers, tested). glob_rot (B, J, 3, 3),
+    root_pos (B, 3), offsets (B, J, 3) or (J, 3); `out`: a (B, J, 3) array to write into (e.g. a view
+    of a recording)."""
+    b, n = glob_rot.shape[:2]
+    terms = np.empty((b, n, 3))                                # the pelvis, then the J - 1 bones
     terms[:, 0] = root_pos
-    np.matmul(glob_r[:, PARENTS[1:n]], offsets[:, 1:, :, None], out=terms[:, 1:n, :, None])
-    terms[:, n] = 0.0
-    path, chain, step = _CHAINS[n]
-    glob_p[:] = np.cumsum(terms[:, path], axis=2)[:, chain, step]
-    return glob_r, glob_p
+    np.matmul(glob_rot[:, PARENTS[1:n]], offsets[..., 1:, :, None], out=terms[:, 1:, :, None])
+    return np.matmul(_ANCESTORS[n], terms, out=out)
 
 
-def _chains(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The tree as chains from the pelvis to each leaf, for `forward_kinematics_levels`' running
-    sums: `path` (C, L) indexes [pelvis, bone 1 .. bone J-1, zero] (bone j is joint j's, padded with
-    the zero past a chain's end), and joint j's position is the sum at (`chain[j]`, `step[j]`)."""
-    leaves = sorted(set(range(n)) - {int(p) for p in PARENTS[1:n]})
-    walks = []
-    for leaf in leaves:
-        walk = [leaf]
-        while walk[-1] != 0:
-            walk.append(int(PARENTS[walk[-1]]))
-        walks.append(walk[::-1])
-    length = max(len(w) for w in walks)
-    path = np.array([[0] + w[1:] + [n] * (length - len(w)) for w in walks])
-    where = {}
-    for c, w in enumerate(walks):
-        for k, j in enumerate(w):
-            where.setdefault(j, (c, k))
-    chain, step = (np.array([where[j][i] for j in range(n)]) for i in (0, 1))
-    return path, chain, step
-
-
-def _levels(n: int) -> list[tuple[slice, slice | np.ndarray]]:
-    """Per depth of the tree: its joints (a slice: SMPL numbers joints depth by depth) and their
-    parents (a slice where they are consecutive or all one joint, else indices)."""
-    depth = [0] * n
-    for j in range(1, n):
-        depth[j] = depth[PARENTS[j]] + 1
-    out: list[tuple[slice, slice | np.ndarray]] = []
-    for d in range(1, max(depth) + 1):
-        js = [j for j in range(n) if depth[j] == d]
-        if js != list(range(js[0], js[-1] + 1)):
-            raise ValueError("joints are not numbered depth by depth")
-        ps = [int(PARENTS[j]) for j in js]
-        if len(set(ps)) == 1:
-            par: slice | np.ndarray = slice(ps[0], ps[0] + 1)            # broadcast over the level
-        elif ps == list(range(ps[0], ps[0] + len(ps))):
-            par = slice(ps[0], ps[0] + len(ps))
-        else:
-            par = np.array(ps)
-        out.append((slice(js[0], js[-1] + 1), par))
-    return out
+def _ancestors(n: int) -> np.ndarray:
+    """(n, n): row j is 1 at joint j and at each of its ancestors (the pelvis included), else 0."""
+    anc = np.zeros((n, n))
+    for j in range(n):
+        k = j
+        anc[j, k] = 1.0
+        while k != 0:
+            k = int(PARENTS[k])
+            anc[j, k] = 1.0
+    return anc
 
 
 def global_to_local(glob_rot: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -333,33 +292,42 @@ def _norm3(v: np.ndarray) -> np.ndarray:
 def sixd_to_matrix(d6: np.ndarray) -> np.ndarray:
     """(..., 6) -> (..., 3, 3) by Gram-Schmidt; any 6 numbers give a valid rotation (a zero first
     column falls back to +X, a second column parallel to the first to the axis least aligned).
-    The fallbacks are only computed where needed, the columns are written in place and the cross
-    product is written out: the same numbers as the plain formulas, a fraction of the numpy calls
+    The fallbacks (and the norms' floor) are only computed where needed and the cross product is
+    one product with the Levi-Civita symbol (its two nonzero terms a sum of exact products, as
+    np.cross's difference): the same numbers as the plain formulas, a fraction of the numpy calls
     (the rollout calls this every frame, where the calls' overhead is its cost)."""
     d6 = np.asarray(d6, dtype=np.float64)
-    a_raw = d6[..., 0:3]
+    shape = d6.shape[:-1]
+    out = np.empty(shape + (3, 3))
+    a_raw, b_in = d6[..., 0:3], d6[..., 3:6]
     na = _norm3(a_raw)
     if np.minimum.reduce(na, axis=None) < 1e-9:                # na.min() without its Python layers
         a_raw = np.where(na < 1e-9, np.array([1.0, 0.0, 0.0]), a_raw)
-        na = _norm3(a_raw)
-    out = np.empty(d6.shape[:-1] + (3, 3))
-    a = out[..., 0]
-    np.divide(a_raw, np.maximum(na, 1e-12), out=a)
-    b_in = d6[..., 3:6]
+        na = np.maximum(_norm3(a_raw), 1e-12)
+    a = np.divide(a_raw, na)
+    out[..., 0] = a
     b_raw = b_in - np.add.reduce(a * b_in, axis=-1, keepdims=True) * a
     nb = _norm3(b_raw)
     if np.minimum.reduce(nb, axis=None) < 1e-9:
         fallback = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
         fallback = fallback - np.sum(a * fallback, -1, keepdims=True) * a
         b_raw = np.where(nb < 1e-9, fallback, b_raw)
-        nb = _norm3(b_raw)
-    np.divide(b_raw, np.maximum(nb, 1e-12), out=out[..., 1])
-    r1, r2 = out[..., _ROLL1, :2], out[..., _ROLL2, :2]          # a and b with rows (1, 2, 0) and (2, 0, 1)
-    np.subtract(r1[..., 0] * r2[..., 1], r2[..., 0] * r1[..., 1], out=out[..., 2])   # a x b, as np.cross
+        nb = np.maximum(_norm3(b_raw), 1e-12)
+    b = np.divide(b_raw, nb)
+    out[..., 1] = b
+    np.matmul((a[..., :, None] * b[..., None, :]).reshape(shape + (9,)), _LEVI_CIVITA, out=out[..., 2])  # a x b
     return out
 
 
-_ROLL1, _ROLL2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+def _levi_civita() -> np.ndarray:
+    """(9, 3): (a outer b).reshape(9) @ this = a x b."""
+    eps = np.zeros((9, 3))
+    for i, j, k in ((1, 2, 0), (2, 0, 1), (0, 1, 2)):
+        eps[i * 3 + j, k], eps[j * 3 + i, k] = 1.0, -1.0
+    return eps
+
+
+_LEVI_CIVITA = _levi_civita()
 
 
 def _sixd_to_matrix_reference(d6: np.ndarray) -> np.ndarray:
@@ -441,5 +409,4 @@ def slerp_matrices(r0: np.ndarray, r1: np.ndarray, t: np.ndarray) -> np.ndarray:
     return quat_to_matrix(w0 * q0 + w1 * q1)
 
 
-_LEVELS = {n: _levels(n) for n in (22, 24)}   # the joints of each depth and their parents
-_CHAINS = {n: _chains(n) for n in (22, 24)}
+_ANCESTORS = {n: _ancestors(n) for n in (22, 24)}

@@ -12,9 +12,13 @@ Prints ``name: value`` lines:
 - ``variants8_seconds``: 8 variants (ContactNet samples 0-7, starts 0.25 m apart) of a 16 s clip in
   one batched rollout (`batched_rollout.synthesize_variants`, contact lock off), best of
   `--repeats`, beside ``single16_seconds``, one such clip alone, from the same run; their ratio is
-  ``variants8_ratio`` (sequential takes would be 8). ``rollout_to_nets`` is rollout_fps / nets_fps
-  (the rollout runs PoseNet's sensor encoders once per distinct root and yaw, outside the per-frame
-  call that nets_fps times, so this can approach or pass 1 without the rollout cheating on math).
+  ``variants8_ratio`` (sequential takes would be 8). ``rollout_to_nets`` is the rollout's speed over
+  the networks' (nets_fps's loop): the median, over `4 * --repeats - 1` pairs, of the networks' time
+  for the clip's frame count divided by the rollout's, each pair timed back to back so that both
+  halves see the same load (the best rollout_fps over the best nets_fps, timed seconds apart, moved
+  0.61-0.74 between three runs on a shared machine). The rollout runs PoseNet's sensor encoders
+  once per distinct root and yaw, outside the per-frame call that nets_fps times, so this can
+  approach or pass 1 without the rollout cheating on math.
 - ``chair_100k_ready_seconds`` (and ``_cpu_seconds``): Estimate chair and the chair's field for a
   catalogue chair subdivided to 147k triangles (`bench_dense_chair`).
 - ``nets_fps``: one PoseNet call plus one ControlNet step, batch 1 (`model_export.evaluation.bench_nets`),
@@ -86,14 +90,22 @@ def bench_rollout(models: Models, chair: Chair, seconds: float, repeats: int) ->
     contacts = sample_contacts(models, field, POSE, n=1, seed=0)[0]
     scene = make_scene(field, POSE, _seat_goal(chair, body.height), contacts)
     synthesize(models, body, scene, START, START_YAW, seconds=2.0, contact_lock=False)  # warm-up
-    best, frames = float("inf"), 0
-    for _ in range(max(1, repeats)):
+    nets_frame = bench_nets.frame_steps(models)[0]
+    best, frames, ratios = float("inf"), 0, []
+    for _ in range(4 * max(1, repeats) - 1):
+        # Each rollout is followed at once by the networks alone for as many frames: a pair sees the
+        # same load, so the pairs' ratios hold still on a machine shared with other jobs.
         t0 = time.perf_counter()
         motion = synthesize(models, body, scene, START, START_YAW, seconds=seconds, contact_lock=False)
-        best = min(best, time.perf_counter() - t0)
+        took = time.perf_counter() - t0
         frames = motion.frames
+        t0 = time.perf_counter()
+        for _ in range(frames):
+            nets_frame()
+        ratios.append((time.perf_counter() - t0) / took)
+        best = min(best, took)
     result = {"rollout_fps": frames / best, "rollout_16s_seconds": best * 16.0 / seconds,
-              "field_build_seconds": build}
+              "field_build_seconds": build, "rollout_to_nets": float(np.median(ratios))}
     return result | bench_variants(models, body, field, chair, repeats)
 
 
@@ -253,7 +265,6 @@ def main(argv: list[str] | None = None) -> None:
     result: dict[str, float | str] = {}
     result.update(bench_rollout(models, chair_by_id(args.chair), args.seconds, args.repeats))
     result.update(bench_nets.bench(models, args.frames))
-    result["rollout_to_nets"] = float(result["rollout_fps"]) / float(result["nets_fps"])
     result.update(bench_dense_chair(args.repeats))
     if args.blender:
         result.update(bench_blender(args.chair, args.seconds, args.repeats, args.model))

@@ -68,7 +68,9 @@ def parameter_counts(path: Path) -> dict[str, int]:
     return counts
 
 
-def bench(models: Models, frames: int) -> dict[str, float]:
+def frame_steps(models: Models) -> tuple[Callable[[], None], Callable[[], None], Callable[[], None]]:
+    """One frame's network work at batch 1 as three callables: PoseNet and a ControlNet step
+    together (what nets_fps times), PoseNet alone, the ControlNet step alone."""
     rng = np.random.default_rng(0)
     x_pose = rng.normal(size=models.posenet.input_size).astype(np.float32)
     x_ctrl = rng.normal(size=models.controlnet.input_size).astype(np.float32)
@@ -77,12 +79,20 @@ def bench(models: Models, frames: int) -> dict[str, float]:
     def control() -> None:
         _, state[0] = models.controlnet.step(x_ctrl, state[0])
 
-    def both() -> None:
+    def pose() -> None:
         models.posenet(x_pose)
+
+    def both() -> None:
+        pose()
         control()
 
-    return {"nets_fps": frames_per_second(both, frames), "posenet_fps": frames_per_second(
-        lambda: models.posenet(x_pose), frames), "controlnet_fps": frames_per_second(control, frames)}
+    return both, pose, control
+
+
+def bench(models: Models, frames: int) -> dict[str, float]:
+    both, pose, control = frame_steps(models)
+    return {"nets_fps": frames_per_second(both, frames), "posenet_fps": frames_per_second(pose, frames),
+            "controlnet_fps": frames_per_second(control, frames)}
 
 
 def main(argv: list[str] | None = None) -> None:

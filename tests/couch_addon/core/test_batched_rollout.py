@@ -21,7 +21,7 @@ from couch_addon.core.skeleton import (
     _sixd_to_matrix_reference,
     axis_angle_to_matrix,
     forward_kinematics,
-    forward_kinematics_levels,
+    joint_positions,
     make_body,
     sixd_to_matrix,
 )
@@ -126,9 +126,7 @@ def test_networks_are_row_exact_and_conversions_unchanged(setup) -> None:
     local = axis_angle_to_matrix(rng.normal(size=(3, 24, 3)) * 0.6)
     off = np.repeat(make_body(1.7).offsets[None], 3, 0)
     g0, p0 = forward_kinematics(local, np.ones((3, 3)), off)
-    g1, p1 = forward_kinematics_levels(local, np.ones((3, 3)), off)
-    np.testing.assert_array_equal(g0, g1)
-    np.testing.assert_array_equal(p0, p1)
+    np.testing.assert_array_equal(joint_positions(g0, np.ones((3, 3)), off), p0)    # FK's positions from its rotations
 
 
 def test_contact_sheet_draws_one_cell_per_take(setup) -> None:
