@@ -433,8 +433,16 @@ def _anchor(c: np.ndarray, hands: np.ndarray, contacts: np.ndarray, rot: np.ndar
     so the corrected keys are rounded to float32 as there) rather than the float64 zeros (True: all
     rows). Hands that are not driven (`active`; `all_active`: none such) keep their (masked, zero)
     keys; the caller skips rows where no hand is driven."""
-    rel = (hands - contacts) @ rot                                         # (A, 2, 3) in the root frame
     keys = c[:, :42].reshape(len(c), 2, _KEYS, 3)                          # a view into c
+    if len(c) == 1 and not all_active:
+        # One scene, one hand driven (the common single bake): that hand's keys alone.
+        h = 0 if active[0, 0] else 1
+        rel = (hands[:, h] - contacts[:, h]) @ rot[0]                        # (1, 3) in the root frame
+        moved = keys[:, h] + (rel[:, None, :] - keys[:, h, :1]) * _FADE
+        rounded = float32 if isinstance(float32, bool) else bool(float32[0])
+        keys[:, h] = moved.astype(np.float32) if rounded else moved
+        return
+    rel = (hands - contacts) @ rot                                         # (A, 2, 3) in the root frame
     moved = keys + (rel[:, :, None, :] - keys[:, :, :1]) * _FADE
     if float32 is True or float32.all():
         moved = moved.astype(np.float32).astype(np.float64)

@@ -77,12 +77,16 @@ def test_batch_gives_every_scene_its_single_rollout(setup) -> None:
 
 def test_rollout_is_the_batch_of_one_and_matches_the_reference(setup) -> None:
     models, field, pose, body, goal, both = setup
-    scene = make_scene(field, pose, goal, both)
+    one_hand = both.copy()
+    one_hand[0] = np.nan                        # a single scene driving one hand: _anchor's own path
     start = _start(pose, -0.3, 3.0)             # behind the chair: around it first
-    fast = rollout(models, body, scene, start, 0.3, 240)
-    ref = rollout_reference(models, body, scene, start, 0.3, 240)
-    for key, v in ref.items():
-        assert np.abs(np.asarray(fast[key], float) - np.asarray(v, float)).max() <= 1e-9, key
+    for contacts in (both, one_hand):
+        scene = make_scene(field, pose, goal, contacts)
+        fast = rollout(models, body, scene, start, 0.3, 240)
+        ref = rollout_reference(models, body, scene, start, 0.3, 240)
+        assert np.abs(fast["hand_phase"]).max() > 0          # ControlNet drove a hand
+        for key, v in ref.items():
+            assert np.abs(np.asarray(fast[key], float) - np.asarray(v, float)).max() <= 1e-9, key
 
 
 def test_synthesize_variants_post_process_each_clip_as_synthesize(setup) -> None:
