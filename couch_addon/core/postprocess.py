@@ -397,6 +397,8 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
         glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
         glob = glob.copy()
         targets_f, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
+        if seated is not None:
+            targets_f = _seat_the_feet(joints, targets_f, fw, np.asarray(seated, float))
         if sdf is not None:
             targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
         standing = None if seated is None else np.asarray(seated) < 1e-4
@@ -407,10 +409,65 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
             on = fw[:, f] > 1e-4
             if on.any():
                 ball = joints[on, JOINT_INDEX[leg[3]]]
-                _pin_limb(glob, joints, body, leg, ball + fw[on, f, None] * (targets_f[on, f] - ball), on, fwd)
+                goal = ball + fw[on, f, None] * (targets_f[on, f] - ball)
+                if seated is not None:
+                    _tiptoe(glob, joints, leg, goal, on, np.asarray(seated, float)[on])
+                _pin_limb(glob, joints, body, leg, goal, on, fwd)
     local = global_to_local(glob)
     _, new_joints = forward_kinematics(local, pelvis, body.offsets)
     return local, new_joints
+
+
+def _seat_the_feet(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, seated: np.ndarray) -> np.ndarray:
+    """A foot pinned through a sit-down slides, as the weight goes onto the seat (`seated` 0 -> 1),
+    from where it landed to where the pose keeps it seated (the networks' ball of the foot, its
+    median over the pin's fully seated frames), and stays there for the rest of that pin. The
+    networks pull the feet back under the seat as the hips go down (5-14 cm in the evaluation
+    clips); pinned where they landed, the leg reached forward and the knee and thigh went down
+    into the seat's front (session 10). Returns new (T, 2, 3) targets."""
+    out = targets.copy()
+    s = np.clip(seated, 0.0, 1.0)
+    for f, leg in enumerate(LEGS):
+        j = JOINT_INDEX[leg[3]]
+        for a, b in _runs(weights[:, f] > 1e-4):
+            full = np.flatnonzero(s[a:b] > 0.999)
+            if not len(full):
+                continue
+            spot = np.median(joints[a + full, j, :2], axis=0)
+            w = s[a:b].copy()
+            w[full[0]:] = 1.0                                   # seated and after: the seated spot
+            out[a:b, f, :2] += w[:, None] * (spot - out[a:b, f, :2])
+    return out
+
+
+MAX_TIPTOE = np.radians(50.0)  # how far a seated foot may point down (heel up) to keep its ball pinned
+
+
+def _tiptoe(glob: np.ndarray, joints: np.ndarray, leg: tuple[str, str, str, str], goal: np.ndarray,
+            on: np.ndarray, seated: np.ndarray) -> None:
+    """Seated, point each pinned foot down towards its pin (heel up, at most MAX_TIPTOE, `seated` of
+    the way) so the ankle stays about where the pose has it (in `glob` and `joints`, in place; the
+    leg's pin then moves the ankle little). Without it, a body the seat lift raised reached its
+    pinned feet by straightening the legs, and the thighs turned down into the seat's front (5-9 cm
+    in 27 of 120 evaluation clips, session 10); a sitter on a high seat rises onto the balls of the
+    feet instead. A foot already pointing at its pin (no lift) is left as it is."""
+    a, b = JOINT_INDEX[leg[2]], JOINT_INDEX[leg[3]]
+    seg = joints[on, b] - joints[on, a]                          # ankle -> ball
+    want = goal - joints[on, a]
+    length = np.linalg.norm(seg, axis=-1)
+    flat = np.linalg.norm(seg[:, :2], axis=-1)
+    heading = seg[:, :2] / np.maximum(flat, 1e-9)[:, None]
+    pitch = np.arctan2(-seg[:, 2], flat)                         # down from the horizontal
+    pitch_want = np.arctan2(-want[:, 2], np.maximum(np.sum(want[:, :2] * heading, -1), 1e-9))
+    new = pitch + np.clip(seated, 0.0, 1.0) * np.clip(pitch_want - pitch, 0.0, MAX_TIPTOE)
+    turn = new - pitch > 1e-6
+    if not turn.any():
+        return
+    new_seg = np.concatenate([heading * (length * np.cos(new))[:, None], -(length * np.sin(new))[:, None]], -1)
+    rot = _align(seg[turn], new_seg[turn])
+    rows = np.flatnonzero(on)[turn]
+    glob[rows, a] = rot @ glob[rows, a]
+    joints[rows, b] = joints[rows, a] + new_seg[turn]
 
 
 FEET_APART = 0.08              # m: a pinned ball of the foot stays this far on its own side of the other

@@ -291,3 +291,76 @@ def test_a_body_sunk_into_the_seat_is_lifted_onto_it_smoothly() -> None:
     assert 0.034 < lift[27] < 0.036
     assert np.abs(np.diff(lift)).max() <= lift.max() / P.SEAT_LIFT_FRAMES + 1e-9    # eased
     assert accelerations(raised[:, :1], 30.0).max() < 10.0
+
+
+def seated_clip() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """T frames of a plain seated pose (thighs level, shanks down, feet on the floor, facing -Y)."""
+    from couch_addon.core.skeleton import axis_angle_to_matrix
+
+    joints, glob = standing_pose(BODY, np.zeros(2), 0.0)
+    local = global_to_local(glob)
+    for side in ("L", "R"):
+        local[J[f"{side}_Hip"]] = axis_angle_to_matrix(np.array([-np.pi / 2, 0.0, 0.0])) @ local[J[f"{side}_Hip"]]
+        local[J[f"{side}_Knee"]] = axis_angle_to_matrix(np.array([np.pi / 2, 0.0, 0.0])) @ local[J[f"{side}_Knee"]]
+    feet = forward_kinematics(local, joints[0], BODY.offsets)[1][J["L_Foot"], 2]
+    pelvis = joints[0] + [0.0, 0.0, BODY.rest_joints[J["L_Foot"], 2] - feet]
+    joints = forward_kinematics(local, pelvis, BODY.offsets)[1]
+    return np.repeat(local[None], T, 0), np.repeat(pelvis[None], T, 0), np.repeat(joints[None], T, 0)
+
+
+@pytest.mark.parametrize("tiptoe", [True, False])
+def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, tiptoe: bool) -> None:
+    """The seat lift raises a body sunk 4 cm into a seat; its feet stay pinned on the floor. Pointing
+    the feet down (heel up) keeps the knees where the pose has them, so the thighs rest on the seat;
+    with the feet kept flat (MAX_TIPTOE 0, the old lock) the legs reach down and the thighs go back
+    into it."""
+    from couch_addon.core.metrics import capsule_samples
+
+    if not tiptoe:
+        monkeypatch.setattr(P, "MAX_TIPTOE", 0.0)
+    local, pelvis, joints = seated_clip()
+    pts, radii, names = capsule_samples(joints[:1], BODY.height)
+    ids = [i for i, n in enumerate(names) if n in P.SEAT_CAPSULES]
+    seat_top = float((pts[0, ids, :, 2] - radii[ids, None]).min()) + 0.04
+    front = joints[0, J["L_Knee"], 1] + 0.05                     # the seat ends 5 cm behind the knees
+
+    def sdf(p: np.ndarray) -> np.ndarray:                        # a solid box seat from the floor
+        centre = np.array([0.0, (front + 0.3) / 2, seat_top / 2])
+        d = np.abs(p - centre) - np.array([0.25, (0.3 - front) / 2, seat_top / 2])
+        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
+
+    seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)
+    feet = np.ones((T, 2), bool)
+    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
+                                feet, sdf=sdf, seated=seated)
+    pts, _, _ = capsule_samples(locked, BODY.height)
+    thighs = [i for i, n in enumerate(names) if n in {("L_Hip", "L_Knee"), ("R_Hip", "R_Knee")}]
+    depth = np.maximum(radii[None, thighs, None] - sdf(pts[:, thighs]), 0.0).max(axis=(1, 2))
+    balls = locked[:, [J["L_Foot"], J["R_Foot"]]]
+    assert np.abs(balls - joints[:, [J["L_Foot"], J["R_Foot"]]]).max() < 0.01       # pinned either way
+    assert locked[40:, 0, 2].min() > pelvis[0, 2] + 0.03                            # the body was lifted
+    if tiptoe:
+        assert depth[40:].max() < P.SEAT_TOLERANCE + 0.01
+        heel_up = locked[40:, [J["L_Ankle"], J["R_Ankle"]], 2] - joints[40:, [J["L_Ankle"], J["R_Ankle"]], 2]
+        assert heel_up.min() > 0.02
+        assert accelerations(locked[:, [J["L_Ankle"], J["R_Ankle"]]], 30.0).max() < 10.0   # eased, no pop
+    else:
+        assert depth[40:].max() > 0.015                                # 1.9 cm here; 0 with the heels up
+
+
+def test_a_foot_pulled_back_while_sitting_down_is_pinned_where_it_sits() -> None:
+    """The networks pull a foot 10 cm back under the seat as the hips go down; its pin follows as
+    the weight goes onto the seat and then stays put (it used to stay where the foot landed)."""
+    _, _, joints = standing_clip()
+    joints = joints.copy()
+    back = np.clip((np.arange(T) - 15) / 10.0, 0.0, 1.0) * 0.10    # frames 15-25
+    joints[:, J["L_Foot"], 1] += back
+    floor = BODY.rest_joints[J["L_Foot"], 2]
+    targets, weights = P.foot_targets(joints, np.ones((T, 2), bool), floor)
+    assert np.abs(targets[40:, 0, 1] - joints[0, J["L_Foot"], 1]).max() < 1e-9      # still: pinned where it landed
+    seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)         # the weight on the seat, frames 10-30
+    moved = P._seat_the_feet(joints, targets, weights, seated)
+    assert np.abs(moved[30:, 0, :2] - joints[-1, J["L_Foot"], :2]).max() < 1e-9     # seated: where the pose sits
+    assert np.abs(moved[:10] - targets[:10]).max() == 0.0                          # standing: unchanged
+    assert np.abs(np.diff(moved[:, 0, 1])).max() < 0.01                           # a slide, no jump
+    np.testing.assert_array_equal(moved[:, 1], targets[:, 1])                       # the other foot did not move
