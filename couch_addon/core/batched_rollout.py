@@ -263,7 +263,7 @@ def rollout_batch(models: Models, bodies: Body | Sequence[Body], scenes: Sequenc
         x[:, _XJ] = net_j[rows] if i > 0 else j_first[rows]
         ph = phase[rows]                                          # F.phase_block, written in place
         ang = 2 * np.pi * ph
-        x[:, _XPHI.start] = np.where(sitting[rows], ph, 0.0)    # F.phase_input_block: the sit phase only
+        x[:, _XPHI.start] = ph * sitting[rows]                   # F.phase_input_block: the sit phase only
         x[:, _XPHI.start + 1], x[:, _XPHI.start + 2] = np.sin(ang), np.cos(ang)
         np.maximum(x, x_lo[:_XI.start], out=x)                    # rollout.clip_to_data
         np.minimum(x, x_hi[:_XI.start], out=x)
