@@ -413,9 +413,65 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
                 if seated is not None:
                     _tiptoe(glob, joints, leg, goal, on, np.asarray(seated, float)[on])
                 _pin_limb(glob, joints, body, leg, goal, on, fwd)
+        if sdf is not None:
+            glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+            glob = glob.copy()
+            for _ in range(2):      # moving the ball moves the knee about half as far: twice
+                _free_feet_out_of_chair(glob, joints, body, fw, sdf, fwd)
+                glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+                glob = glob.copy()
     local = global_to_local(glob)
     _, new_joints = forward_kinematics(local, pelvis, body.offsets)
     return local, new_joints
+
+
+def _lower_leg_depth(joints: np.ndarray, leg: tuple[str, str, str, str], height: float, sdf: Sdf
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(T,) how deep the shank and foot capsules (knee -> ankle -> ball) are inside the chair, and
+    (T, 3) the deepest point of each frame."""
+    k, a, b = (JOINT_INDEX[n] for n in leg[1:])
+    u = np.linspace(0.0, 1.0, 5)[None, :, None]
+    pts = np.concatenate([joints[:, k, None] + u * (joints[:, a, None] - joints[:, k, None]),
+                          joints[:, a, None] + u[:, 1:] * (joints[:, b, None] - joints[:, a, None])], 1)
+    radius = np.array([CAPSULES[8][2]] * 5 + [CAPSULES[10][2]] * 4) * height
+    depth = radius[None] - sdf(pts)
+    deepest = depth.argmax(1)
+    return np.maximum(depth.max(1), 0.0), pts[np.arange(len(pts)), deepest]
+
+
+def _free_feet_out_of_chair(glob: np.ndarray, joints: np.ndarray, body: Body, fw: np.ndarray, sdf: Sdf,
+                            fwd: np.ndarray) -> None:
+    """A leg no pin holds (the networks' own steps) whose shin or foot goes into the chair is turned
+    at the hip (the whole leg) so its deepest point leaves the chair horizontally, along the field's
+    gradient there, by that depth (eased over FOOT_BLEND frames either side, in `glob`, in place).
+    Moving the foot alone bent the knee further in. A foot stepping back under a sofa's front as the
+    body stands put the shin 3.5 cm into it (heldout_007, session 10)."""
+    e = 1e-3
+    for f, leg in enumerate(LEGS):
+        depth, deepest = _lower_leg_depth(joints, leg, body.height, sdf)
+        depth = depth * (fw[:, f] <= 1e-4)
+        if depth.max() < 1e-3:
+            continue
+        grad = np.stack([(sdf(deepest + e * np.eye(3)[i]) - sdf(deepest - e * np.eye(3)[i])) / (2 * e)
+                         for i in range(2)], -1)
+        out = np.concatenate([grad, np.zeros((len(grad), 1))], -1)
+        flat = np.linalg.norm(out, axis=-1) < 1e-6
+        out[flat] = fwd[flat]
+        out /= np.linalg.norm(out, axis=-1, keepdims=True)
+        # The direction smoothed over time, the size eased so it is never below the depth (no pop).
+        way = _smooth(out * np.maximum(depth, 1e-6)[:, None], SMOOTH_FRAMES)
+        way /= np.maximum(np.linalg.norm(way, axis=-1, keepdims=True), 1e-12)
+        size = _ease(depth / depth.max(), FOOT_BLEND) * depth.max()
+        hip = joints[:, JOINT_INDEX[leg[0]]]
+        arm = deepest - hip
+        axis = np.cross(arm, way)
+        norm = np.linalg.norm(axis, axis=-1)
+        angle = size / np.maximum(norm, 1e-6)        # |arm x way| is the lever of a turn about axis
+        on = (size > 1e-4) & (norm > 1e-6)
+        if on.any():
+            rot = np.tile(np.eye(3), (len(glob), 1, 1))
+            rot[on] = axis_angle_to_matrix((axis / np.maximum(norm, 1e-12)[:, None] * angle[:, None])[on])
+            _rotate_subtree(glob, JOINT_INDEX[leg[0]], rot)
 
 
 def _seat_the_feet(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, seated: np.ndarray) -> np.ndarray:

@@ -364,3 +364,34 @@ def test_a_foot_pulled_back_while_sitting_down_is_pinned_where_it_sits() -> None
     assert np.abs(moved[:10] - targets[:10]).max() == 0.0                          # standing: unchanged
     assert np.abs(np.diff(moved[:, 0, 1])).max() < 0.01                           # a slide, no jump
     np.testing.assert_array_equal(moved[:, 1], targets[:, 1])                       # the other foot did not move
+
+
+@pytest.mark.parametrize("push", [True, False])
+def test_a_free_foot_whose_shin_walks_into_the_chair_is_moved_out(monkeypatch, push: bool) -> None:
+    """The body walks its shins 3.4 cm into a seat's front with no foot pinned (the
+    networks' own steps): the lock moves the feet out so the shin and foot capsules stay outside,
+    eased (no pop); left alone (the function a no-op) they go in."""
+    if not push:
+        monkeypatch.setattr(P, "_free_feet_out_of_chair", lambda *args: None)
+    local, pelvis, joints = standing_clip()
+    r = 0.030 * BODY.height                                       # the shin capsule (skeleton.CAPSULES)
+    front = joints[0, [J["L_Knee"], J["R_Knee"], J["L_Ankle"], J["R_Ankle"]], 1].min() - r    # facing -Y
+    walk = np.clip((np.arange(T) - 15) / 20.0, 0.0, 1.0) * 0.04   # frames 15-35: 4 cm forward
+    pelvis = pelvis.copy()
+    pelvis[:, 1] -= walk
+
+    def sdf(p: np.ndarray) -> np.ndarray:         # a seat front 0.15-0.45 m up (toe room below) ending at `front`
+        centre, half = np.array([0.0, front - 0.2, 0.3]), np.array([0.4, 0.2, 0.15])
+        d = np.abs(p - centre) - half
+        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
+
+    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
+                                np.zeros((T, 2), bool), sdf=sdf)
+    depth = np.max([P._lower_leg_depth(locked, leg, BODY.height, sdf)[0] for leg in P.LEGS], axis=0)
+    if push:
+        assert depth.max() < 0.005
+        feet = locked[:, [J["L_Foot"], J["R_Foot"]]]
+        assert np.abs(feet[:, :, 2] - joints[:, [J["L_Foot"], J["R_Foot"]], 2]).max() < 0.01   # still on the floor
+        assert accelerations(feet, 30.0).max() < 10.0
+    else:
+        assert depth.max() > 0.03
