@@ -395,27 +395,24 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     if foot_contact is not None:
         _pivot_feet(glob, joints, fwd, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
-        glob = glob.copy()
-        targets_f, fw = foot_targets(joints, foot_contact, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
-        if seated is not None:
-            targets_f = _seat_the_feet(joints, targets_f, fw, np.asarray(seated, float))
+        contact = np.asarray(foot_contact, bool).copy()
+        for _ in range(2):
+            pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact, fwd, left, sdf, seated)
+            if sdf is None:
+                break
+            # A pin whose shin the pose takes into the chair (the body turning and backing onto the
+            # seat over a foot held where it landed; not yet sitting) lets go there and the foot is
+            # planted anew.
+            standing = np.ones(len(joints), bool) if seated is None else np.asarray(seated) < 0.5
+            stuck = np.stack([(_lower_leg_depth(pinned, leg, body.height, sdf, from_knee=0.3)[0] > PIN_INTO_CHAIR)
+                              & (fw[:, f] > 1e-4) & standing for f, leg in enumerate(LEGS)], 1)
+            if not stuck.any():
+                break
+            for f in range(2):
+                for a, b in _runs(stuck[:, f]):
+                    contact[max(0, a - FOOT_BLEND):b + FOOT_BLEND, f] = False
+        glob, joints = pinned_glob, pinned
         if sdf is not None:
-            targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
-        standing = None if seated is None else np.asarray(seated) < 1e-4
-        targets_f = _keep_feet_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2],
-                                     standing)
-        targets_f, fw = _swing_apart(joints, targets_f, fw, left, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
-        for f, leg in enumerate(LEGS):
-            on = fw[:, f] > 1e-4
-            if on.any():
-                ball = joints[on, JOINT_INDEX[leg[3]]]
-                goal = ball + fw[on, f, None] * (targets_f[on, f] - ball)
-                if seated is not None:
-                    _tiptoe(glob, joints, leg, goal, on, np.asarray(seated, float)[on])
-                _pin_limb(glob, joints, body, leg, goal, on, fwd)
-        if sdf is not None:
-            glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
-            glob = glob.copy()
             for _ in range(2):      # moving the ball moves the knee about half as far: twice
                 _free_feet_out_of_chair(glob, joints, body, fw, sdf, fwd)
                 glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
@@ -425,14 +422,46 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     return local, new_joints
 
 
-def _lower_leg_depth(joints: np.ndarray, leg: tuple[str, str, str, str], height: float, sdf: Sdf
-                     ) -> tuple[np.ndarray, np.ndarray]:
+PIN_INTO_CHAIR = 0.01          # m: a pinned leg's shin or foot this deep in the chair ends the pin there
+
+
+def _pin_feet(glob: np.ndarray, joints: np.ndarray, body: Body, pelvis: np.ndarray, foot_contact: np.ndarray,
+              fwd: np.ndarray, left: np.ndarray, sdf: Sdf | None, seated: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The feet's pins (`lock_contacts`) on `glob` (in place) and `joints` (the pose before them):
+    returns the pinned global rotations, joints (after FK) and the (T, 2) pin weights."""
+    floor = body.rest_joints[JOINT_INDEX["L_Foot"], 2]
+    targets_f, fw = foot_targets(joints, foot_contact, floor)
+    if seated is not None:
+        targets_f = _seat_the_feet(joints, targets_f, fw, np.asarray(seated, float))
+    if sdf is not None:
+        targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
+    standing = None if seated is None else np.asarray(seated) < 1e-4
+    targets_f = _keep_feet_apart(joints, targets_f, fw, left, floor, standing)
+    targets_f, fw = _swing_apart(joints, targets_f, fw, left, floor)
+    joints = joints.copy()
+    for f, leg in enumerate(LEGS):
+        on = fw[:, f] > 1e-4
+        if on.any():
+            ball = joints[on, JOINT_INDEX[leg[3]]]
+            goal = ball + fw[on, f, None] * (targets_f[on, f] - ball)
+            if seated is not None:
+                _tiptoe(glob, joints, leg, goal, on, np.asarray(seated, float)[on])
+            _pin_limb(glob, joints, body, leg, goal, on, fwd)
+    glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+    return glob.copy(), joints, fw
+
+
+def _lower_leg_depth(joints: np.ndarray, leg: tuple[str, str, str, str], height: float, sdf: Sdf,
+                     from_knee: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(T,) how deep the shank and foot capsules (knee -> ankle -> ball) are inside the chair, and
-    (T, 3) the deepest point of each frame."""
+    (T, 3) the deepest point of each frame; `from_knee`: the share of the shank next to the knee left
+    out (a seated calf rests against the seat's front edge)."""
     k, a, b = (JOINT_INDEX[n] for n in leg[1:])
-    u = np.linspace(0.0, 1.0, 5)[None, :, None]
+    u = np.linspace(from_knee, 1.0, 5)[None, :, None]
+    w = np.linspace(0.0, 1.0, 5)[None, 1:, None]
     pts = np.concatenate([joints[:, k, None] + u * (joints[:, a, None] - joints[:, k, None]),
-                          joints[:, a, None] + u[:, 1:] * (joints[:, b, None] - joints[:, a, None])], 1)
+                          joints[:, a, None] + w * (joints[:, b, None] - joints[:, a, None])], 1)
     radius = np.array([CAPSULES[8][2]] * 5 + [CAPSULES[10][2]] * 4) * height
     depth = radius[None] - sdf(pts)
     deepest = depth.argmax(1)

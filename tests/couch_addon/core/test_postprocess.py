@@ -322,7 +322,7 @@ def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, ti
     pts, radii, names = capsule_samples(joints[:1], BODY.height)
     ids = [i for i, n in enumerate(names) if n in P.SEAT_CAPSULES]
     seat_top = float((pts[0, ids, :, 2] - radii[ids, None]).min()) + 0.04
-    front = joints[0, J["L_Knee"], 1] + 0.05                     # the seat ends 5 cm behind the knees
+    front = joints[0, J["L_Knee"], 1] + 0.10                     # the seat ends 10 cm behind the knees
 
     def sdf(p: np.ndarray) -> np.ndarray:                        # a solid box seat from the floor
         centre = np.array([0.0, (front + 0.3) / 2, seat_top / 2])
@@ -336,11 +336,11 @@ def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, ti
     pts, _, _ = capsule_samples(locked, BODY.height)
     thighs = [i for i, n in enumerate(names) if n in {("L_Hip", "L_Knee"), ("R_Hip", "R_Knee")}]
     depth = np.maximum(radii[None, thighs, None] - sdf(pts[:, thighs]), 0.0).max(axis=(1, 2))
-    balls = locked[:, [J["L_Foot"], J["R_Foot"]]]
-    assert np.abs(balls - joints[:, [J["L_Foot"], J["R_Foot"]]]).max() < 0.01       # pinned either way
     assert locked[40:, 0, 2].min() > pelvis[0, 2] + 0.03                            # the body was lifted
     if tiptoe:
-        assert depth[40:].max() < P.SEAT_TOLERANCE + 0.01
+        balls = locked[:, [J["L_Foot"], J["R_Foot"]]]
+        assert np.abs(balls - joints[:, [J["L_Foot"], J["R_Foot"]]]).max() < 0.01   # pinned throughout
+        assert depth[40:].max() < P.SEAT_TOLERANCE + 0.005
         heel_up = locked[40:, [J["L_Ankle"], J["R_Ankle"]], 2] - joints[40:, [J["L_Ankle"], J["R_Ankle"]], 2]
         assert heel_up.min() > 0.02
         assert accelerations(locked[:, [J["L_Ankle"], J["R_Ankle"]]], 30.0).max() < 10.0   # eased, no pop
@@ -395,3 +395,31 @@ def test_a_free_foot_whose_shin_walks_into_the_chair_is_moved_out(monkeypatch, p
         assert accelerations(feet, 30.0).max() < 10.0
     else:
         assert depth.max() > 0.03
+
+
+@pytest.mark.parametrize("release", [True, False])
+def test_a_pin_that_would_put_its_shin_into_the_chair_lets_go(monkeypatch, release: bool) -> None:
+    """As the body moves 4 cm towards a seat's front over feet pinned where they landed, the shins
+    would go into it; the pins let go there (the feet re-planted, then moved out with the free
+    feet), so the shin and foot capsules stay outside. Without the release they go in."""
+    if not release:
+        monkeypatch.setattr(P, "PIN_INTO_CHAIR", np.inf)
+    local, pelvis, joints = standing_clip()
+    r = 0.030 * BODY.height
+    front = joints[0, [J["L_Knee"], J["R_Knee"], J["L_Ankle"], J["R_Ankle"]], 1].min() - r
+    pelvis = pelvis.copy()
+    pelvis[:, 1] -= np.clip((np.arange(T) - 15) / 20.0, 0.0, 1.0) * 0.04
+
+    def sdf(p: np.ndarray) -> np.ndarray:
+        centre, half = np.array([0.0, front - 0.2, 0.3]), np.array([0.4, 0.2, 0.15])
+        d = np.abs(p - centre) - half
+        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
+
+    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
+                                np.ones((T, 2), bool), sdf=sdf)
+    depth = np.max([P._lower_leg_depth(locked, leg, BODY.height, sdf)[0] for leg in P.LEGS], axis=0)
+    if release:
+        assert depth.max() < 0.005
+        assert accelerations(locked[:, [J["L_Foot"], J["R_Foot"]]], 30.0).max() < 15.0
+    else:
+        assert depth.max() > 0.02
