@@ -332,8 +332,7 @@ class _FrameTables:
     yaw: np.ndarray         # (N, T + 1)
     rot: np.ndarray         # (N, T + 1, 3, 3) rot_z(yaw)
     active: np.ndarray      # (N, T + 1, 2) bool
-    mask: np.ndarray        # (N, T + 1, 56) bool: C's entries of the driven hands
-    keep: np.ndarray        # the mask as float32 1 and 0: C * keep zeroes the others (faster than np.where)
+    keep: np.ndarray        # (N, T + 1, 56) float32 1 on C's entries of the driven hands, else 0 (C * keep)
     weight: np.ndarray      # (N, T + 1) rollout.control_weight
 
     @classmethod
@@ -354,7 +353,7 @@ class _FrameTables:
         for h in range(2):
             hand[h, h * 21:(h + 1) * 21] = hand[h, 42 + h * _KEYS:42 + (h + 1) * _KEYS] = True
         mask = (active[..., :, None] & hand).any(-2)
-        return cls(root, yaw, rot_z(yaw), active, mask, mask.astype(np.float32), weight)
+        return cls(root, yaw, rot_z(yaw), active, mask.astype(np.float32), weight)
 
 
 def _clip_bounds(models: Models) -> tuple[np.ndarray, np.ndarray]:

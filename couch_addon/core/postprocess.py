@@ -395,28 +395,30 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     if foot_contact is not None:
         _pivot_feet(glob, joints, fwd, body.rest_joints[JOINT_INDEX["L_Foot"], 2])
         glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
-        contact = np.asarray(foot_contact, bool).copy()
-        for _ in range(2):
-            pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact, fwd, left, sdf, seated)
-            if sdf is None:
-                break
+        contact = np.asarray(foot_contact, bool)
+        pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact, fwd, left, sdf, seated)
+        if sdf is not None:
             # A pin whose shin the pose takes into the chair (the body turning and backing onto the
             # seat over a foot held where it landed; not yet sitting) lets go there and the foot is
             # planted anew.
             standing = np.ones(len(joints), bool) if seated is None else np.asarray(seated) < 0.5
             stuck = np.stack([(_lower_leg_depth(pinned, leg, body.height, sdf, from_knee=0.3)[0] > PIN_INTO_CHAIR)
                               & (fw[:, f] > 1e-4) & standing for f, leg in enumerate(LEGS)], 1)
-            if not stuck.any():
-                break
-            for f in range(2):
-                for a, b in _runs(stuck[:, f]):
-                    contact[max(0, a - FOOT_BLEND):b + FOOT_BLEND, f] = False
+            if stuck.any():
+                contact = contact.copy()
+                for f in range(2):
+                    for a, b in _runs(stuck[:, f]):
+                        contact[max(0, a - FOOT_BLEND):b + FOOT_BLEND, f] = False
+                pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact, fwd, left, sdf,
+                                                    seated)
         glob, joints = pinned_glob, pinned
         if sdf is not None:
-            for _ in range(2):      # moving the ball moves the knee about half as far: twice
-                _free_feet_out_of_chair(glob, joints, body, fw, sdf, fwd)
-                glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
-                glob = glob.copy()
+            _free_feet_out_of_chair(glob, joints, body, fw, sdf, fwd)
+            # Turning the leg moves the deepest point about as far as asked, but the next one may
+            # come in: once more on the turned pose.
+            glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
+            glob = glob.copy()
+            _free_feet_out_of_chair(glob, joints, body, fw, sdf, fwd)
     local = global_to_local(glob)
     _, new_joints = forward_kinematics(local, pelvis, body.offsets)
     return local, new_joints

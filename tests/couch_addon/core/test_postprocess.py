@@ -3,6 +3,8 @@ elbow within their limits, pins ease in and out, palms rest on surfaces, a style
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 
@@ -293,6 +295,14 @@ def test_a_body_sunk_into_the_seat_is_lifted_onto_it_smoothly() -> None:
     assert accelerations(raised[:, :1], 30.0).max() < 10.0
 
 
+def box_sdf(centre: np.ndarray, half: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """The signed distance to a solid axis-aligned box (a stand-in chair part)."""
+    def sdf(p: np.ndarray) -> np.ndarray:
+        d = np.abs(p - centre) - half
+        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
+    return sdf
+
+
 def seated_clip() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """T frames of a plain seated pose (thighs level, shanks down, feet on the floor, facing -Y)."""
     from couch_addon.core.skeleton import axis_angle_to_matrix
@@ -324,10 +334,8 @@ def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, ti
     seat_top = float((pts[0, ids, :, 2] - radii[ids, None]).min()) + 0.04
     front = joints[0, J["L_Knee"], 1] + 0.10                     # the seat ends 10 cm behind the knees
 
-    def sdf(p: np.ndarray) -> np.ndarray:                        # a solid box seat from the floor
-        centre = np.array([0.0, (front + 0.3) / 2, seat_top / 2])
-        d = np.abs(p - centre) - np.array([0.25, (0.3 - front) / 2, seat_top / 2])
-        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
+    sdf = box_sdf(np.array([0.0, (front + 0.3) / 2, seat_top / 2]),                  # a solid box seat
+                  np.array([0.25, (0.3 - front) / 2, seat_top / 2]))                   # from the floor
 
     seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)
     feet = np.ones((T, 2), bool)
@@ -366,6 +374,22 @@ def test_a_foot_pulled_back_while_sitting_down_is_pinned_where_it_sits() -> None
     np.testing.assert_array_equal(moved[:, 1], targets[:, 1])                       # the other foot did not move
 
 
+def shins_into_seat_front(feet_pinned: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The standing body moving 4 cm forward (frames 15-35) towards a seat's front (0.15-0.45 m up,
+    toe room below) that starts touching its shins: the locked joints, the raw joints, and the
+    deeper lower leg's depth in the seat per frame."""
+    local, pelvis, joints = standing_clip()
+    r = 0.030 * BODY.height                                       # the shin capsule (skeleton.CAPSULES)
+    front = joints[0, [J["L_Knee"], J["R_Knee"], J["L_Ankle"], J["R_Ankle"]], 1].min() - r    # facing -Y
+    pelvis = pelvis.copy()
+    pelvis[:, 1] -= np.clip((np.arange(T) - 15) / 20.0, 0.0, 1.0) * 0.04
+    sdf = box_sdf(np.array([0.0, front - 0.2, 0.3]), np.array([0.4, 0.2, 0.15]))
+    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
+                                np.full((T, 2), feet_pinned), sdf=sdf)
+    depth = np.max([P._lower_leg_depth(locked, leg, BODY.height, sdf)[0] for leg in P.LEGS], axis=0)
+    return locked, joints, depth
+
+
 @pytest.mark.parametrize("push", [True, False])
 def test_a_free_foot_whose_shin_walks_into_the_chair_is_moved_out(monkeypatch, push: bool) -> None:
     """The body walks its shins 3.4 cm into a seat's front with no foot pinned (the
@@ -373,21 +397,7 @@ def test_a_free_foot_whose_shin_walks_into_the_chair_is_moved_out(monkeypatch, p
     eased (no pop); left alone (the function a no-op) they go in."""
     if not push:
         monkeypatch.setattr(P, "_free_feet_out_of_chair", lambda *args: None)
-    local, pelvis, joints = standing_clip()
-    r = 0.030 * BODY.height                                       # the shin capsule (skeleton.CAPSULES)
-    front = joints[0, [J["L_Knee"], J["R_Knee"], J["L_Ankle"], J["R_Ankle"]], 1].min() - r    # facing -Y
-    walk = np.clip((np.arange(T) - 15) / 20.0, 0.0, 1.0) * 0.04   # frames 15-35: 4 cm forward
-    pelvis = pelvis.copy()
-    pelvis[:, 1] -= walk
-
-    def sdf(p: np.ndarray) -> np.ndarray:         # a seat front 0.15-0.45 m up (toe room below) ending at `front`
-        centre, half = np.array([0.0, front - 0.2, 0.3]), np.array([0.4, 0.2, 0.15])
-        d = np.abs(p - centre) - half
-        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
-
-    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
-                                np.zeros((T, 2), bool), sdf=sdf)
-    depth = np.max([P._lower_leg_depth(locked, leg, BODY.height, sdf)[0] for leg in P.LEGS], axis=0)
+    locked, joints, depth = shins_into_seat_front(feet_pinned=False)
     if push:
         assert depth.max() < 0.005
         feet = locked[:, [J["L_Foot"], J["R_Foot"]]]
@@ -404,20 +414,7 @@ def test_a_pin_that_would_put_its_shin_into_the_chair_lets_go(monkeypatch, relea
     feet), so the shin and foot capsules stay outside. Without the release they go in."""
     if not release:
         monkeypatch.setattr(P, "PIN_INTO_CHAIR", np.inf)
-    local, pelvis, joints = standing_clip()
-    r = 0.030 * BODY.height
-    front = joints[0, [J["L_Knee"], J["R_Knee"], J["L_Ankle"], J["R_Ankle"]], 1].min() - r
-    pelvis = pelvis.copy()
-    pelvis[:, 1] -= np.clip((np.arange(T) - 15) / 20.0, 0.0, 1.0) * 0.04
-
-    def sdf(p: np.ndarray) -> np.ndarray:
-        centre, half = np.array([0.0, front - 0.2, 0.3]), np.array([0.4, 0.2, 0.15])
-        d = np.abs(p - centre) - half
-        return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(-1), 0.0)
-
-    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
-                                np.ones((T, 2), bool), sdf=sdf)
-    depth = np.max([P._lower_leg_depth(locked, leg, BODY.height, sdf)[0] for leg in P.LEGS], axis=0)
+    locked, _, depth = shins_into_seat_front(feet_pinned=True)
     if release:
         assert depth.max() < 0.005
         assert accelerations(locked[:, [J["L_Foot"], J["R_Foot"]]], 30.0).max() < 15.0
