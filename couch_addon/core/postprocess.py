@@ -19,7 +19,9 @@ from __future__ import annotations
 import numpy as np
 
 from .ik import two_bone_ik
+from .labels import FOOT_HEIGHT_MARGIN
 from .metrics import Sdf, capsule_samples
+from .motion_quality import PLANTED_MAX_SPEED
 from .skeleton import (
     CAPSULES,
     JOINT_INDEX,
@@ -107,7 +109,26 @@ REPLANT = 0.12                 # m: a foot the networks move this far from its p
 REPLANT_PELVIS_SPEED = 0.3     # m/s: while the body moves this fast (rising, walking; never sitting still)
 
 
-def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -> tuple[np.ndarray, np.ndarray]:
+def _while_on_the_floor(on: np.ndarray, low: np.ndarray) -> np.ndarray:
+    """(T,) contact runs `on` grown over the frames next to them where the foot is still `low`
+    (on the floor and slower than a swing, as the motion report counts a planted foot). The
+    networks' contact label, like the capture's, needs a foot slower than 15 cm/s as well as a low
+    one, so it turns on a few frames after the foot touches down and off before it lifts: eased
+    in and out there, the foot slid 15-50 cm/s along the floor at every step (most of the
+    planted-foot p95 on the fixed scenes, session 11)."""
+    out = on.copy()
+    for a, b in _runs(on):
+        while a > 0 and low[a - 1] and not out[a - 1]:
+            a -= 1
+            out[a] = True
+        while b < len(on) and low[b] and not out[b]:
+            out[b] = True
+            b += 1
+    return out
+
+
+def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float, released: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Where each foot (ball) is pinned while its contact label is on: where it was when the
     contact began, on the floor; (T, 2, 3) targets and (T, 2) weights easing in and out. Where the
     networks move a labelled foot more than REPLANT from its pin (pulling the feet back under the
@@ -118,14 +139,20 @@ def foot_targets(joints: np.ndarray, foot_contact: np.ndarray, floor_z: float) -
     Two pins of one foot closer than 2 FOOT_BLEND free frames share the gap (the first eases out
     over its first half, the next in over the rest): overlapping, the next pin's ease-in took the
     frames of the last one's ease-out and the foot jumped 55 cm to its next spot in one frame (a
-    4-frame step of the networks' in a turn; 526 m/s² in one of 120 evaluation clips, session 9)."""
+    4-frame step of the networks' in a turn; 526 m/s² in one of 120 evaluation clips, session 9).
+    Pins grow over the frames next to them where the foot is still on the floor
+    (`_while_on_the_floor`), except into `released` (T, 2) frames, where a pin was let go."""
     t = len(joints)
     targets = np.zeros((t, 2, 3))
     weights = np.zeros((t, 2))
     pelvis_speed = np.linalg.norm(np.gradient(joints[:, 0], axis=0), axis=-1) * 30.0 if t > 1 else np.zeros(t)
     for f, leg in enumerate(LEGS):
         j = JOINT_INDEX[leg[3]]
-        on = np.asarray(foot_contact[:, f], bool)
+        speed = np.linalg.norm(np.gradient(joints[:, j, :2], axis=0), axis=-1) * 30.0 if t > 1 else np.zeros(t)
+        low = (joints[:, j, 2] - floor_z < FOOT_HEIGHT_MARGIN) & (speed < PLANTED_MAX_SPEED)
+        if released is not None:
+            low &= ~released[:, f]
+        on = _while_on_the_floor(np.asarray(foot_contact[:, f], bool), low)
         pins: list[tuple[int, int, np.ndarray]] = []      # (first frame, first frame after, spot)
         k = 0
         while k < t:
@@ -404,13 +431,18 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
             standing = np.ones(len(joints), bool) if seated is None else np.asarray(seated) < 0.5
             stuck = np.stack([(_lower_leg_depth(pinned, leg, body.height, sdf, from_knee=0.3)[0] > PIN_INTO_CHAIR)
                               & (fw[:, f] > 1e-4) & standing for f, leg in enumerate(LEGS)], 1)
+            released = np.zeros_like(contact)
             if stuck.any():
-                contact = contact.copy()
                 for f in range(2):
                     for a, b in _runs(stuck[:, f]):
-                        contact[max(0, a - FOOT_BLEND):b + FOOT_BLEND, f] = False
-                pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact, fwd, left, sdf,
-                                                    seated)
+                        released[max(0, a - FOOT_BLEND):b + FOOT_BLEND, f] = True
+                pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact & ~released, fwd,
+                                                    left, sdf, seated, released)
+            if seated is not None:
+                hover = _toe_rest(joints, pinned, body, sdf, np.asarray(seated, float))
+                if hover.max() > 1e-4:
+                    pinned_glob, pinned, fw = _pin_feet(glob.copy(), joints, body, pelvis, contact & ~released, fwd,
+                                                        left, sdf, seated, released, hover)
         glob, joints = pinned_glob, pinned
         if sdf is not None:
             _free_feet_out_of_chair(glob, joints, body, fw, sdf, fwd)
@@ -425,22 +457,72 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
 
 
 PIN_INTO_CHAIR = 0.01          # m: a pinned leg's shin or foot this deep in the chair ends the pin there
+TOE_REST = 0.03                # m: a seated ball of the foot may rise this far off the floor (the toes,
+                               # pointing down at MAX_TIPTOE, still reach it)
+THIGHS = (("L_Hip", "L_Knee"), ("R_Hip", "R_Knee"))
+
+
+def _thigh_depths(joints: np.ndarray, height: float, sdf: Sdf) -> np.ndarray:
+    """(T, 2) how deep each thigh capsule is inside the chair (m, >= 0)."""
+    pts, radii, names = capsule_samples(joints, height)
+    ids = [names.index(n) for n in THIGHS]
+    return np.maximum(radii[None, ids, None] - sdf(pts[:, ids]), 0.0).max(-1)
+
+
+def _toe_rest(lifted: np.ndarray, pinned: np.ndarray, body: Body, sdf: Sdf, seated: np.ndarray) -> np.ndarray:
+    """(T, 2) how far each seated foot's pin rises off the floor, where pulling the ball of the foot
+    down to the floor (from the seat-lifted pose `lifted` to the `pinned` one) took that leg's thigh
+    into the seat's front edge: a sitter on a seat too high for the legs rests on the toes. The rise
+    undoes the share of the pin's drop that sank the thigh (the thigh sinks about in proportion),
+    at most TOE_REST, `seated` of the way, and only as far as the shin and foot stay out of the
+    chair, eased over SEAT_LIFT_FRAMES (no pop). On the fixed scenes the pins sank the thighs
+    1.5-2.4 cm into a stool's and an armchair's front (session 11)."""
+    before = _thigh_depths(lifted, body.height, sdf)
+    after = _thigh_depths(pinned, body.height, sdf)
+    sunk = after - np.maximum(before, SEAT_TOLERANCE)
+    feet = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
+    drop = np.maximum(lifted[:, feet, 2] - pinned[:, feet, 2], 0.0)
+    share = np.clip(sunk / np.maximum(after - before, 1e-6), 0.0, 1.0) * (sunk > 0)
+    hover = np.minimum(share * drop, TOE_REST) * np.clip(seated, 0.0, 1.0)[:, None]
+    for f, leg in enumerate(LEGS):
+        # Not where raising the shin and foot takes them into the chair (a foot tucked under an
+        # armchair's front): the largest share of the rise that keeps them as deep as they were.
+        if hover[:, f].max() < 1e-6:
+            continue
+        lower = [JOINT_INDEX[n] for n in leg[1:]]               # knee, ankle, ball: they rise together
+        depth = _lower_leg_depth(pinned, leg, body.height, sdf)[0]
+        fits = np.zeros(len(hover))
+        for frac in (0.25, 0.5, 0.75, 1.0):
+            raised = pinned.copy()
+            raised[:, lower, 2] += frac * hover[:, f, None]
+            clear = _lower_leg_depth(raised, leg, body.height, sdf)[0] <= depth + 1e-3
+            fits = np.where(clear & (fits == frac - 0.25), frac, fits)
+        hover[:, f] *= fits
+    for f in range(2):
+        peak = float(hover[:, f].max())
+        if peak > 1e-6:
+            hover[:, f] = _ease(hover[:, f] / peak, SEAT_LIFT_FRAMES) * peak
+    return hover
 
 
 def _pin_feet(glob: np.ndarray, joints: np.ndarray, body: Body, pelvis: np.ndarray, foot_contact: np.ndarray,
-              fwd: np.ndarray, left: np.ndarray, sdf: Sdf | None, seated: np.ndarray | None
+              fwd: np.ndarray, left: np.ndarray, sdf: Sdf | None, seated: np.ndarray | None,
+              released: np.ndarray | None = None, hover: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The feet's pins (`lock_contacts`) on `glob` (in place) and `joints` (the pose before them):
-    returns the pinned global rotations, joints (after FK) and the (T, 2) pin weights."""
+    returns the pinned global rotations, joints (after FK) and the (T, 2) pin weights (0 where
+    the foot steps from one pin to the next: a leg in a step is free to be turned out of the chair)."""
     floor = body.rest_joints[JOINT_INDEX["L_Foot"], 2]
-    targets_f, fw = foot_targets(joints, foot_contact, floor)
+    targets_f, fw = foot_targets(joints, foot_contact, floor, released)
     if seated is not None:
         targets_f = _seat_the_feet(joints, targets_f, fw, np.asarray(seated, float))
     if sdf is not None:
         targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
     standing = None if seated is None else np.asarray(seated) < 1e-4
     targets_f = _keep_feet_apart(joints, targets_f, fw, left, floor, standing)
-    targets_f, fw = _swing_apart(joints, targets_f, fw, left, floor)
+    targets_f, fw, stepping = _step_between_pins(joints, targets_f, fw, left, floor,
+                                                 None if seated is None else np.asarray(seated) > 1e-4)
+    targets_f, fw = _swing_apart(joints, targets_f, fw, left, floor, stepping)
     joints = joints.copy()
     for f, leg in enumerate(LEGS):
         on = fw[:, f] > 1e-4
@@ -449,9 +531,11 @@ def _pin_feet(glob: np.ndarray, joints: np.ndarray, body: Body, pelvis: np.ndarr
             goal = ball + fw[on, f, None] * (targets_f[on, f] - ball)
             if seated is not None:
                 _tiptoe(glob, joints, leg, goal, on, np.asarray(seated, float)[on])
+            if hover is not None:   # a seated foot resting on its toes (`_toe_rest`), pointing as on the floor
+                goal[:, 2] += hover[on, f]
             _pin_limb(glob, joints, body, leg, goal, on, fwd)
     glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
-    return glob.copy(), joints, fw
+    return glob.copy(), joints, np.where(stepping, 0.0, fw)     # a stepping foot is not held
 
 
 def _lower_leg_depth(joints: np.ndarray, leg: tuple[str, str, str, str], height: float, sdf: Sdf,
@@ -525,6 +609,58 @@ def _seat_the_feet(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray,
             w[full[0]:] = 1.0                                   # seated and after: the seated spot
             out[a:b, f, :2] += w[:, None] * (spot - out[a:b, f, :2])
     return out
+
+
+STEP_FRAMES = 20               # frames: a foot free for at most this long between two pins takes a step
+STEP_MIN_FRAMES = 4            # frames: a shorter gap between two pins is bridged on the floor
+STEP_LIFT = (0.03, 0.06)       # m: the ball of the foot rises at least / at most this high in a step
+STEP_LIFT_PER_M = 0.4          # of the step's length: how high the step lifts between those bounds
+STEP_LEAD = 0.2                # of the step's time: the foot rises (and lands) before (after) it moves
+STEP_RISE = 0.3                # of the step's time: how long the foot takes to rise to its lift (and land)
+
+
+def _step_between_pins(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
+                       foot_z: float, lifted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A foot free for a short while between two pins (a step, or a re-plant where the networks
+    dragged it) is taken from the first spot to the next in a step: it rises first, moves while
+    lifted and comes down onto the next spot, at least STEP_LIFT[0] up, or as high as the networks
+    swing it (not on `lifted` (T,) frames, where the seat lift has raised the whole pose). Eased
+    out and in where the networks had it, the foot slid along the floor at every step: the
+    networks' feet shuffle low at the start of a walk (0-1.4 cm up at 50-100 cm/s), and the
+    planted-foot p95 of the fixed scenes was 17.5-19.5 cm/s (session 11). A gap shorter than
+    STEP_MIN_FRAMES is bridged on the floor (a lift in one or two frames is a pop). A step that
+    would pass closer than FEET_APART to the other foot (along the hips' `left`) arcs out round
+    it, while it is lifted (without the arc, `_swing_apart` shifted the crossing steps, and the pins they landed on
+    with them, by up to 18 cm for their whole stretch, a seated foot included). Returns targets
+    (T, 2, 3) and weights (T, 2) with the steps' frames pinned to their path, and (T, 2) which
+    frames are steps."""
+    out_t, out_w = targets.copy(), weights.copy()
+    stepping = np.zeros(weights.shape, bool)
+    feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
+    heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
+    for f, leg in enumerate(LEGS):
+        sign = 1.0 if f == 0 else -1.0
+        j = JOINT_INDEX[leg[3]]
+        full = _runs(weights[:, f] > 1.0 - 1e-4)
+        for (_, e), (k, _) in zip(full[:-1], full[1:], strict=True):
+            if k - e > STEP_FRAMES:
+                continue
+            a, b = targets[e - 1, f], targets[k, f]
+            length = float(np.linalg.norm((b - a)[:2]))
+            lift = float(np.clip(STEP_LIFT_PER_M * length, *STEP_LIFT)) if k - e >= STEP_MIN_FRAMES else 0.0
+            s = (np.arange(e, k) - e + 1) / (k - e + 1)
+            u = smoothstep((s - STEP_LEAD) / (1.0 - 2.0 * STEP_LEAD))
+            path = a + u[:, None] * (b - a)
+            rise = smoothstep(s / STEP_RISE) * smoothstep((1.0 - s) / STEP_RISE)
+            arc = foot_z + lift * rise
+            swing = joints[e:k, j, 2] if lifted is None else np.where(lifted[e:k], -np.inf, joints[e:k, j, 2])
+            path[:, 2] = np.maximum(np.maximum(a[2], b[2]) + arc - foot_z, swing if lift > 0 else -np.inf)
+            out_t[e:k, f], out_w[e:k, f], stepping[e:k, f] = path, 1.0, True
+            held = feet[e:k] + out_w[e:k, :, None] * (out_t[e:k] - feet[e:k])
+            need = np.maximum(FEET_APART - _separation(held, heel[e:k], left[e:k], f, sign), 0.0).max()
+            if need > 0:
+                out_t[e:k, f] += (need * sign * rise ** 2)[:, None] * left[e:k] * [1.0, 1.0, 0.0]
+    return out_t, out_w, stepping
 
 
 MAX_TIPTOE = np.radians(50.0)  # how far a seated foot may point down (heel up) to keep its ball pinned
@@ -629,7 +765,7 @@ SWING_LOW = 0.15               # m above the standing foot height: feet this low
 
 
 def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, left: np.ndarray,
-                 foot_z: float) -> tuple[np.ndarray, np.ndarray]:
+                 foot_z: float, stepping: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Where a foot that is not pinned crosses the other one near the floor (the networks' steps
     in a turn), move it sideways to its own side (a foot in the air may move; a raised, crossed
     leg is a pose and is left alone). Returns the targets and weights with those frames added.
@@ -646,13 +782,16 @@ def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, l
     low = (held[..., 2] < foot_z + SWING_LOW).all(1)
     out_t, out_w = targets.copy(), weights.copy()
     t = len(joints)
+    swinging = weights < 1.0 - 1e-4                             # swinging, or easing in or out of a pin
+    if stepping is not None:        # a step between two pins (`_step_between_pins`) swings too: each
+        swinging = swinging | stepping      # pin takes the shift it was entered with, not the last free one's
     for f, sign in ((0, 1.0), (1, -1.0)):
         sep = _separation(held, heel, left, f, sign)
-        free = weights[:, f] < 1.0 - 1e-4                       # swinging, or easing in or out of a pin
-        bad = free & low & (sep < FEET_APART)
+        free = swinging[:, f]
+        bad = free & low & (sep < FEET_APART - 1e-6)    # a step's arc leaves a foot exactly FEET_APART out
         if not bad.any():
             continue
-        both_free = free & (weights[:, 1 - f] < 1.0 - 1e-4)  # both swinging: each moves half the way
+        both_free = free & swinging[:, 1 - f]  # both swinging: each moves half the way
         need = np.where(bad, (FEET_APART - sep) * np.where(both_free, 0.5, 1.0), 0.0)
         w = _ease(bad.astype(float), FOOT_BLEND)
         # The shift spreads over the eased frames (largest need nearby), so the foot moves smoothly.

@@ -251,6 +251,78 @@ def test_two_pins_of_a_foot_a_short_step_apart_do_not_make_it_jump() -> None:
     assert np.allclose(ball[:30], raw[0]) and np.allclose(ball[34:], raw[-1])      # planted on both sides
 
 
+def _planted_max(joints: np.ndarray) -> float:
+    """The fastest planted foot (cm/s) of a clip, planted as the motion report counts it."""
+    from couch_addon.core.metrics import foot_skating
+    from couch_addon.core.motion_quality import planted_feet
+
+    return float(foot_skating(joints, planted_feet(joints, 30.0, BODY.height), 30.0).max() * 100)
+
+
+def test_a_pin_covers_the_frames_its_foot_is_still_on_the_floor() -> None:
+    """The networks' contact label turns on a few frames after the foot touches down (it needs a
+    slow foot): the pin starts where the foot first rests on the floor, so the foot does not slide
+    into it. A foot moving faster than a planted one (a swing along the floor) is not taken in."""
+    joints = standing_clip()[2].copy()
+    creep = np.clip((np.arange(T) - 20) / 10, 0, 1) * 0.07            # 7 cm at 21 cm/s, on the floor
+    joints[:, J["L_Foot"], 1] -= creep
+    contact = np.zeros((T, 2), bool)
+    contact[30:, 0] = True                                            # the label comes on once it stops
+    contact[:, 1] = True
+    targets, w = P.foot_targets(joints, contact, BODY.rest_joints[J["L_Foot"], 2])
+    assert np.all(w[20:, 0] == 1.0)                                   # pinned from the first frame on the floor
+    assert np.allclose(targets[20:, 0, :2], joints[20, J["L_Foot"], :2])
+
+
+@pytest.mark.parametrize("step", [True, False])
+def test_a_foot_dragged_to_a_new_pin_takes_a_step(monkeypatch, step: bool) -> None:
+    """Walking, the networks drag a foot 24 cm along the floor (0.5 cm up, 40 cm/s) with its contact
+    label on: the pin lets go after REPLANT and the foot is planted anew. In between, the lock lifts
+    it off the floor while it moves and lands it on the next spot, so no planted frame slides (the
+    fastest planted foot, as the motion report counts it, under 1 cm/s; eased where the networks
+    have it, `STEP_FRAMES` 0, over 15). A networks' swing higher than the step is kept."""
+    if not step:
+        monkeypatch.setattr(P, "STEP_FRAMES", 0)
+    joints = standing_clip()[2].copy()
+    foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    joints[:, 0, 1] -= np.arange(T) / 30.0                              # the pelvis walks at 1 m/s
+    drag = np.clip((np.arange(T) - 10) / 18, 0, 1) * 0.24
+    joints[:, [J["L_Ankle"], J["L_Foot"]], 1] -= drag[:, None]
+    joints[10:28, J["L_Foot"], 2] += 0.005
+    contact = np.ones((T, 2), bool)
+    targets, w = P.foot_targets(joints, contact, foot_z)
+    targets, w, stepping = P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+    ball = joints[:, J["L_Foot"]] + w[:, 0, None] * (targets[:, 0] - joints[:, J["L_Foot"]])
+    out = joints.copy()
+    out[:, J["L_Foot"]] = ball
+    if step:
+        assert stepping[:, 0].any() and not stepping[:, 1].any()
+        moving = np.linalg.norm(np.diff(ball[:, :2], axis=0), axis=-1) > 0.002
+        assert (ball[1:][moving, 2] > foot_z + 0.025).all()          # off the floor while it moves
+        assert _planted_max(out) < 1.0
+    else:
+        assert _planted_max(out) > 15.0
+    assert np.allclose(ball[:5, :2], joints[0, J["L_Foot"], :2])      # planted before and after
+    assert np.allclose(ball[-5:, :2], joints[-1, J["L_Foot"], :2], atol=0.05)
+
+
+def test_a_step_keeps_a_higher_swing_of_the_networks() -> None:
+    """Where the networks lift the foot higher than the step would, the step keeps their height."""
+    joints = standing_clip()[2].copy()
+    foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    targets = np.repeat(joints[:, [J["L_Foot"], J["R_Foot"]]], 1, 0).copy()
+    targets[..., 2] = foot_z
+    targets[30:, 0, 1] -= 0.2
+    w = np.ones((T, 2))
+    w[24:30, 0] = 0.0
+    joints[27, J["L_Foot"], 2] = foot_z + 0.12
+    t, fw, stepping = P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+    assert np.all(stepping[24:30, 0]) and np.all(fw[24:30, 0] == 1.0)
+    assert t[27, 0, 2] == pytest.approx(foot_z + 0.12)
+    assert np.all(t[24:30, 0, 2] >= foot_z + P.STEP_LIFT[0] * 0.3)
+    assert np.all(np.diff(t[23:31, 0, 1]) <= 1e-12)                     # from one spot to the next
+
+
 def test_push_out_lifts_points_inside_a_surface_and_leaves_the_rest() -> None:
     """The lock never pins a palm inside the chair: points closer than the radius to a box's
     surface (or inside it) go out along the field's normal to exactly the radius."""
@@ -318,32 +390,56 @@ def seated_clip() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.repeat(local[None], T, 0), np.repeat(pelvis[None], T, 0), np.repeat(joints[None], T, 0)
 
 
+def _lift_a_sunk_sitter(sunk: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The plain seated pose `sunk` m into a box seat that ends 10 cm behind the knees, feet pinned,
+    through the lock: (T,) thigh depth in the seat, locked joints, the pose's joints and pelvis."""
+    from couch_addon.core.metrics import capsule_samples
+
+    local, pelvis, joints = seated_clip()
+    pts, radii, names = capsule_samples(joints[:1], BODY.height)
+    ids = [i for i, n in enumerate(names) if n in P.SEAT_CAPSULES]
+    seat_top = float((pts[0, ids, :, 2] - radii[ids, None]).min()) + sunk
+    front = joints[0, J["L_Knee"], 1] + 0.10
+    sdf = box_sdf(np.array([0.0, (front + 0.3) / 2, seat_top / 2]),                  # a solid box seat
+                  np.array([0.25, (0.3 - front) / 2, seat_top / 2]))                   # from the floor
+    seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)
+    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
+                                np.ones((T, 2), bool), sdf=sdf, seated=seated)
+    pts, _, _ = capsule_samples(locked, BODY.height)
+    thighs = [i for i, n in enumerate(names) if n in {("L_Hip", "L_Knee"), ("R_Hip", "R_Knee")}]
+    depth = np.maximum(radii[None, thighs, None] - sdf(pts[:, thighs]), 0.0).max(axis=(1, 2))
+    return depth, locked, joints, pelvis
+
+
+@pytest.mark.parametrize("toe_rest", [True, False])
+def test_a_sitter_on_a_seat_too_high_for_its_legs_rests_on_its_toes(monkeypatch, toe_rest: bool) -> None:
+    """Sunk 9 cm, the lifted sitter cannot keep its thighs on the seat and its pinned balls of the
+    feet on the floor, even on tiptoe: the feet rise off the floor (at most TOE_REST, smoothly) by
+    as much as it takes to keep the thighs out of the seat's front edge; without (TOE_REST 0) the
+    thighs sink over 1 cm into it."""
+    if not toe_rest:
+        monkeypatch.setattr(P, "TOE_REST", 0.0)
+    depth, locked, joints, _ = _lift_a_sunk_sitter(0.09)
+    rise = locked[:, [J["L_Foot"], J["R_Foot"]], 2] - joints[:, [J["L_Foot"], J["R_Foot"]], 2]
+    if toe_rest:
+        assert depth[40:].max() < P.SEAT_TOLERANCE + 0.005
+        assert 0.005 < rise.max() <= P.TOE_REST + 1e-6
+        assert accelerations(locked[:, [J["L_Foot"], J["R_Foot"]]], 30.0).max() < 10.0   # eased, no pop
+    else:
+        assert depth[40:].max() > 0.01
+        assert rise.max() < 1e-3
+
+
 @pytest.mark.parametrize("tiptoe", [True, False])
 def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, tiptoe: bool) -> None:
     """The seat lift raises a body sunk 4 cm into a seat; its feet stay pinned on the floor. Pointing
     the feet down (heel up) keeps the knees where the pose has them, so the thighs rest on the seat;
-    with the feet kept flat (MAX_TIPTOE 0, the old lock) the legs reach down and the thighs go back
-    into it."""
-    from couch_addon.core.metrics import capsule_samples
-
+    with the feet kept flat (MAX_TIPTOE 0 and no toe rest, the old lock) the legs reach down and
+    the thighs go back into it."""
     if not tiptoe:
         monkeypatch.setattr(P, "MAX_TIPTOE", 0.0)
-    local, pelvis, joints = seated_clip()
-    pts, radii, names = capsule_samples(joints[:1], BODY.height)
-    ids = [i for i, n in enumerate(names) if n in P.SEAT_CAPSULES]
-    seat_top = float((pts[0, ids, :, 2] - radii[ids, None]).min()) + 0.04
-    front = joints[0, J["L_Knee"], 1] + 0.10                     # the seat ends 10 cm behind the knees
-
-    sdf = box_sdf(np.array([0.0, (front + 0.3) / 2, seat_top / 2]),                  # a solid box seat
-                  np.array([0.25, (0.3 - front) / 2, seat_top / 2]))                   # from the floor
-
-    seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)
-    feet = np.ones((T, 2), bool)
-    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
-                                feet, sdf=sdf, seated=seated)
-    pts, _, _ = capsule_samples(locked, BODY.height)
-    thighs = [i for i, n in enumerate(names) if n in {("L_Hip", "L_Knee"), ("R_Hip", "R_Knee")}]
-    depth = np.maximum(radii[None, thighs, None] - sdf(pts[:, thighs]), 0.0).max(axis=(1, 2))
+        monkeypatch.setattr(P, "TOE_REST", 0.0)
+    depth, locked, joints, pelvis = _lift_a_sunk_sitter(0.04)
     assert locked[40:, 0, 2].min() > pelvis[0, 2] + 0.03                            # the body was lifted
     if tiptoe:
         balls = locked[:, [J["L_Foot"], J["R_Foot"]]]
