@@ -474,8 +474,9 @@ def _toe_rest(lifted: np.ndarray, pinned: np.ndarray, body: Body, sdf: Sdf, seat
     down to the floor (from the seat-lifted pose `lifted` to the `pinned` one) took that leg's thigh
     into the seat's front edge: a sitter on a seat too high for the legs rests on the toes. The rise
     undoes the share of the pin's drop that sank the thigh (the thigh sinks about in proportion),
-    at most TOE_REST, `seated` of the way, and only as far as the shin and foot stay out of the
-    chair, eased over SEAT_LIFT_FRAMES (no pop). On the fixed scenes the pins sank the thighs
+    at most TOE_REST, and only as far as the shin and foot stay out of the chair; eased over
+    SEAT_LIFT_FRAMES (no pop; the ease may reach a few frames where the shin test said less), then
+    `seated` of the way (never while the body stands). On the fixed scenes the pins sank the thighs
     1.5-2.4 cm into a stool's and an armchair's front (session 11)."""
     before = _thigh_depths(lifted, body.height, sdf)
     after = _thigh_depths(pinned, body.height, sdf)
@@ -483,7 +484,7 @@ def _toe_rest(lifted: np.ndarray, pinned: np.ndarray, body: Body, sdf: Sdf, seat
     feet = [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]
     drop = np.maximum(lifted[:, feet, 2] - pinned[:, feet, 2], 0.0)
     share = np.clip(sunk / np.maximum(after - before, 1e-6), 0.0, 1.0) * (sunk > 0)
-    hover = np.minimum(share * drop, TOE_REST) * np.clip(seated, 0.0, 1.0)[:, None]
+    hover = np.minimum(share * drop, TOE_REST)
     for f, leg in enumerate(LEGS):
         # Not where raising the shin and foot takes them into the chair (a foot tucked under an
         # armchair's front): the largest share of the rise that keeps them as deep as they were.
@@ -502,7 +503,7 @@ def _toe_rest(lifted: np.ndarray, pinned: np.ndarray, body: Body, sdf: Sdf, seat
         peak = float(hover[:, f].max())
         if peak > 1e-6:
             hover[:, f] = _ease(hover[:, f] / peak, SEAT_LIFT_FRAMES) * peak
-    return hover
+    return hover * np.clip(seated, 0.0, 1.0)[:, None]          # eased, then never where the body stands
 
 
 def _pin_feet(glob: np.ndarray, joints: np.ndarray, body: Body, pelvis: np.ndarray, foot_contact: np.ndarray,
@@ -520,8 +521,8 @@ def _pin_feet(glob: np.ndarray, joints: np.ndarray, body: Body, pelvis: np.ndarr
         targets_f = _out_of_chair(targets_f, sdf, CAPSULES[10][2] * body.height)
     standing = None if seated is None else np.asarray(seated) < 1e-4
     targets_f = _keep_feet_apart(joints, targets_f, fw, left, floor, standing)
-    targets_f, fw, stepping = _step_between_pins(joints, targets_f, fw, left, floor,
-                                                 None if seated is None else np.asarray(seated) > 1e-4)
+    lifted = None if seated is None or sdf is None else np.asarray(seated) > 1e-4      # the seat lift's frames
+    targets_f, fw, stepping = _step_between_pins(joints, targets_f, fw, left, floor, lifted)
     targets_f, fw = _swing_apart(joints, targets_f, fw, left, floor, stepping)
     joints = joints.copy()
     for f, leg in enumerate(LEGS):
@@ -532,7 +533,7 @@ def _pin_feet(glob: np.ndarray, joints: np.ndarray, body: Body, pelvis: np.ndarr
             if seated is not None:
                 _tiptoe(glob, joints, leg, goal, on, np.asarray(seated, float)[on])
             if hover is not None:   # a seated foot resting on its toes (`_toe_rest`), pointing as on the floor
-                goal[:, 2] += hover[on, f]
+                goal[:, 2] += fw[on, f] * hover[on, f]
             _pin_limb(glob, joints, body, leg, goal, on, fwd)
     glob, joints = forward_kinematics(global_to_local(glob), pelvis, body.offsets)
     return glob.copy(), joints, np.where(stepping, 0.0, fw)     # a stepping foot is not held
@@ -613,6 +614,7 @@ def _seat_the_feet(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray,
 
 STEP_FRAMES = 20               # frames: a foot free for at most this long between two pins takes a step
 STEP_MIN_FRAMES = 4            # frames: a shorter gap between two pins is bridged on the floor
+STEP_MIN_LENGTH = 0.01         # m: so is a shorter move (a contact label dropping out: no hop on the spot)
 STEP_LIFT = (0.03, 0.06)       # m: the ball of the foot rises at least / at most this high in a step
 STEP_LIFT_PER_M = 0.4          # of the step's length: how high the step lifts between those bounds
 STEP_LEAD = 0.2                # of the step's time: the foot rises (and lands) before (after) it moves
@@ -628,18 +630,17 @@ def _step_between_pins(joints: np.ndarray, targets: np.ndarray, weights: np.ndar
     out and in where the networks had it, the foot slid along the floor at every step: the
     networks' feet shuffle low at the start of a walk (0-1.4 cm up at 50-100 cm/s), and the
     planted-foot p95 of the fixed scenes was 17.5-19.5 cm/s (session 11). A gap shorter than
-    STEP_MIN_FRAMES is bridged on the floor (a lift in one or two frames is a pop). A step that
-    would pass closer than FEET_APART to the other foot (along the hips' `left`) arcs out round
-    it, while it is lifted (without the arc, `_swing_apart` shifted the crossing steps, and the pins they landed on
+    STEP_MIN_FRAMES, or a move under STEP_MIN_LENGTH, is bridged on the floor (a lift in one or two
+    frames is a pop; a label dropping out is no step). A step that would pass closer than
+    FEET_APART to the other foot (along the hips' `left`, both feet near the floor) arcs out round
+    it while it is lifted (without the arc, `_swing_apart` shifted the crossing steps, and the pins they landed on
     with them, by up to 18 cm for their whole stretch, a seated foot included). Returns targets
     (T, 2, 3) and weights (T, 2) with the steps' frames pinned to their path, and (T, 2) which
     frames are steps."""
     out_t, out_w = targets.copy(), weights.copy()
     stepping = np.zeros(weights.shape, bool)
-    feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
-    heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
+    rise = np.zeros(weights.shape)                                # (T, 2) how far into its lift each step is
     for f, leg in enumerate(LEGS):
-        sign = 1.0 if f == 0 else -1.0
         j = JOINT_INDEX[leg[3]]
         full = _runs(weights[:, f] > 1.0 - 1e-4)
         for (_, e), (k, _) in zip(full[:-1], full[1:], strict=True):
@@ -647,19 +648,30 @@ def _step_between_pins(joints: np.ndarray, targets: np.ndarray, weights: np.ndar
                 continue
             a, b = targets[e - 1, f], targets[k, f]
             length = float(np.linalg.norm((b - a)[:2]))
-            lift = float(np.clip(STEP_LIFT_PER_M * length, *STEP_LIFT)) if k - e >= STEP_MIN_FRAMES else 0.0
+            lift = (float(np.clip(STEP_LIFT_PER_M * length, *STEP_LIFT))
+                    if k - e >= STEP_MIN_FRAMES and length >= STEP_MIN_LENGTH else 0.0)
             s = (np.arange(e, k) - e + 1) / (k - e + 1)
             u = smoothstep((s - STEP_LEAD) / (1.0 - 2.0 * STEP_LEAD))
             path = a + u[:, None] * (b - a)
-            rise = smoothstep(s / STEP_RISE) * smoothstep((1.0 - s) / STEP_RISE)
-            arc = foot_z + lift * rise
-            swing = joints[e:k, j, 2] if lifted is None else np.where(lifted[e:k], -np.inf, joints[e:k, j, 2])
-            path[:, 2] = np.maximum(np.maximum(a[2], b[2]) + arc - foot_z, swing if lift > 0 else -np.inf)
-            out_t[e:k, f], out_w[e:k, f], stepping[e:k, f] = path, 1.0, True
-            held = feet[e:k] + out_w[e:k, :, None] * (out_t[e:k] - feet[e:k])
-            need = np.maximum(FEET_APART - _separation(held, heel[e:k], left[e:k], f, sign), 0.0).max()
-            if need > 0:
-                out_t[e:k, f] += (need * sign * rise ** 2)[:, None] * left[e:k] * [1.0, 1.0, 0.0]
+            r = smoothstep(s / STEP_RISE) * smoothstep((1.0 - s) / STEP_RISE)
+            floor = max(a[2], b[2])
+            path[:, 2] = floor + lift * r
+            if lift > 0:        # as high as the networks swing it, eased in and out like the lift
+                swing = joints[e:k, j, 2] if lifted is None else np.where(lifted[e:k], floor, joints[e:k, j, 2])
+                path[:, 2] = np.maximum(path[:, 2], floor + r * (swing - floor))
+            out_t[e:k, f], out_w[e:k, f], stepping[e:k, f], rise[e:k, f] = path, 1.0, True, r
+    if stepping.any():
+        # Round the other foot where both are near the floor, by the step's worst overlap; the outward
+        # move follows the square of the rise, so it happens in the air.
+        feet = joints[:, [JOINT_INDEX["L_Foot"], JOINT_INDEX["R_Foot"]]]
+        heel = feet - joints[:, [JOINT_INDEX["L_Ankle"], JOINT_INDEX["R_Ankle"]]]
+        for f, sign in ((0, 1.0), (1, -1.0)):
+            for a, b in _runs(stepping[:, f]):
+                held = feet[a:b] + out_w[a:b, :, None] * (out_t[a:b] - feet[a:b])
+                low = (held[..., 2] < foot_z + SWING_LOW).all(1)
+                gap = np.maximum(FEET_APART - _separation(held, heel[a:b], left[a:b], f, sign), 0.0) * low
+                if gap.max() > 0:
+                    out_t[a:b, f, :2] += (gap.max() * sign * rise[a:b, f] ** 2)[:, None] * left[a:b, :2]
     return out_t, out_w, stepping
 
 
@@ -788,7 +800,7 @@ def _swing_apart(joints: np.ndarray, targets: np.ndarray, weights: np.ndarray, l
     for f, sign in ((0, 1.0), (1, -1.0)):
         sep = _separation(held, heel, left, f, sign)
         free = swinging[:, f]
-        bad = free & low & (sep < FEET_APART - 1e-6)    # a step's arc leaves a foot exactly FEET_APART out
+        bad = free & low & (sep < FEET_APART - 1e-6)    # a step's arc can leave a foot exactly FEET_APART out
         if not bad.any():
             continue
         both_free = free & swinging[:, 1 - f]  # both swinging: each moves half the way

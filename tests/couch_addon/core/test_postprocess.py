@@ -262,7 +262,8 @@ def _planted_max(joints: np.ndarray) -> float:
 def test_a_pin_covers_the_frames_its_foot_is_still_on_the_floor() -> None:
     """The networks' contact label turns on a few frames after the foot touches down (it needs a
     slow foot): the pin starts where the foot first rests on the floor, so the foot does not slide
-    into it. A foot moving faster than a planted one (a swing along the floor) is not taken in."""
+    into it (a swing along the floor, faster than a planted foot, is not taken in: the short-step
+    test below)."""
     joints = standing_clip()[2].copy()
     creep = np.clip((np.arange(T) - 20) / 10, 0, 1) * 0.07            # 7 cm at 21 cm/s, on the floor
     joints[:, J["L_Foot"], 1] -= creep
@@ -310,7 +311,7 @@ def test_a_step_keeps_a_higher_swing_of_the_networks() -> None:
     """Where the networks lift the foot higher than the step would, the step keeps their height."""
     joints = standing_clip()[2].copy()
     foot_z = BODY.rest_joints[J["L_Foot"], 2]
-    targets = np.repeat(joints[:, [J["L_Foot"], J["R_Foot"]]], 1, 0).copy()
+    targets = joints[:, [J["L_Foot"], J["R_Foot"]]].copy()
     targets[..., 2] = foot_z
     targets[30:, 0, 1] -= 0.2
     w = np.ones((T, 2))
@@ -390,9 +391,11 @@ def seated_clip() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.repeat(local[None], T, 0), np.repeat(pelvis[None], T, 0), np.repeat(joints[None], T, 0)
 
 
-def _lift_a_sunk_sitter(sunk: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The plain seated pose `sunk` m into a box seat that ends 10 cm behind the knees, feet pinned,
-    through the lock: (T,) thigh depth in the seat, locked joints, the pose's joints and pelvis."""
+def _lift_a_sunk_sitter(sunk: float, feet: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The plain seated pose `sunk` m into a box seat that ends 10 cm behind the knees, feet pinned
+    (or as `feet` (T, 2) says), through the lock: (T,) thigh depth in the seat, locked joints, the
+    pose's joints and pelvis."""
     from couch_addon.core.metrics import capsule_samples
 
     local, pelvis, joints = seated_clip()
@@ -404,7 +407,7 @@ def _lift_a_sunk_sitter(sunk: float) -> tuple[np.ndarray, np.ndarray, np.ndarray
                   np.array([0.25, (0.3 - front) / 2, seat_top / 2]))                   # from the floor
     seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)
     _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
-                                np.ones((T, 2), bool), sdf=sdf, seated=seated)
+                                np.ones((T, 2), bool) if feet is None else feet, sdf=sdf, seated=seated)
     pts, _, _ = capsule_samples(locked, BODY.height)
     thighs = [i for i, n in enumerate(names) if n in {("L_Hip", "L_Knee"), ("R_Hip", "R_Knee")}]
     depth = np.maximum(radii[None, thighs, None] - sdf(pts[:, thighs]), 0.0).max(axis=(1, 2))
@@ -430,6 +433,24 @@ def test_a_sitter_on_a_seat_too_high_for_its_legs_rests_on_its_toes(monkeypatch,
         assert rise.max() < 1e-3
 
 
+@pytest.mark.parametrize("min_length", [True, False])
+def test_a_contact_label_dropping_out_is_no_step(monkeypatch, min_length: bool) -> None:
+    """Two pins 5 mm apart with 6 free frames between them (the label dropping out, not a step):
+    the foot is bridged on the floor, no hop on the spot (with STEP_MIN_LENGTH 0 it hops 3 cm)."""
+    if not min_length:
+        monkeypatch.setattr(P, "STEP_MIN_LENGTH", 0.0)
+    joints = standing_clip()[2].copy()
+    foot_z = BODY.rest_joints[J["L_Foot"], 2]
+    targets = joints[:, [J["L_Foot"], J["R_Foot"]]].copy()
+    targets[..., 2] = foot_z
+    targets[30:, 0, 1] -= 0.005
+    w = np.ones((T, 2))
+    w[24:30, 0] = 0.0
+    t, fw, stepping = P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+    assert np.all(stepping[24:30, 0])
+    assert np.allclose(t[:, 0, 2], foot_z) if min_length else t[:, 0, 2].max() > foot_z + 0.02
+
+
 @pytest.mark.parametrize("tiptoe", [True, False])
 def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, tiptoe: bool) -> None:
     """The seat lift raises a body sunk 4 cm into a seat; its feet stay pinned on the floor. Pointing
@@ -442,8 +463,9 @@ def test_a_lifted_sitter_rises_onto_the_balls_of_its_pinned_feet(monkeypatch, ti
     depth, locked, joints, pelvis = _lift_a_sunk_sitter(0.04)
     assert locked[40:, 0, 2].min() > pelvis[0, 2] + 0.03                            # the body was lifted
     if tiptoe:
-        balls = locked[:, [J["L_Foot"], J["R_Foot"]]]
-        assert np.abs(balls - joints[:, [J["L_Foot"], J["R_Foot"]]]).max() < 0.01   # pinned throughout
+        balls = locked[:, [J["L_Foot"], J["R_Foot"]]] - joints[:, [J["L_Foot"], J["R_Foot"]]]
+        assert np.abs(balls[..., :2]).max() < 0.01                                  # pinned throughout,
+        assert -1e-6 < balls[..., 2].min() and balls[..., 2].max() <= P.TOE_REST    # at most on its toes
         assert depth[40:].max() < P.SEAT_TOLERANCE + 0.005
         heel_up = locked[40:, [J["L_Ankle"], J["R_Ankle"]], 2] - joints[40:, [J["L_Ankle"], J["R_Ankle"]], 2]
         assert heel_up.min() > 0.02
