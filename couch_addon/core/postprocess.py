@@ -367,19 +367,62 @@ def seat_lift(joints: np.ndarray, height: float, sdf: Sdf, seated: np.ndarray) -
     of inside it (issue 12: the raw networks sink 1.4-9 cm, the capture's own sitters 3-4 cm at its
     pelvis clearance; this is post-processing, the raw figure is reported beside it). `seated` (T,)
     in [0, 1] gates it (the sit phase: only a sitting body is lifted). Never below what each frame
-    needs (within SEAT_TOLERANCE), eased so it changes smoothly (no pop)."""
+    needs (within SEAT_TOLERANCE), eased so it changes smoothly (no pop). Only points under a
+    surface facing up count (within 60° of up: a seat, its front edge); walls are `back_push`'s."""
     pts, radii, names = capsule_samples(joints, height)
     ids = [i for i, n in enumerate(names) if n in SEAT_CAPSULES]
     pts, radii = pts[:, ids], radii[ids]
     lift = np.zeros(len(joints))
     for _ in range(3):      # a lift changes what the seat's edges see: settle it
         moved = pts + np.array([0.0, 0.0, 1.0]) * lift[:, None, None, None]
-        depth = np.maximum(radii[None, :, None] - sdf(moved), 0.0).max(axis=(1, 2))
-        lift = lift + np.maximum(depth - SEAT_TOLERANCE, 0.0) * seated
+        depth = np.maximum(radii[None, :, None] - sdf(moved), 0.0)
+        inside = depth > 0
+        if inside.any():    # only under surfaces that face up: lifting does not leave a backrest or an armrest's side
+            depth[inside] *= _normals(sdf, moved[inside])[:, 2] >= 0.5
+        lift = lift + np.maximum(depth.max(axis=(1, 2)) - SEAT_TOLERANCE, 0.0) * seated
     peak = float(lift.max())
     if peak < 1e-6:
         return np.zeros(len(joints))
     return _ease(lift / peak, SEAT_LIFT_FRAMES) * peak
+
+
+BACK = ("Pelvis", "Spine2")       # the lower back: the capsule a backrest can take in
+
+
+def _normals(sdf: Sdf, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
+    """(N, 3) unit outward normals of the distance field at `points` (N, 3), by central differences."""
+    g = np.stack([sdf(points + eps * np.eye(3)[m]) - sdf(points - eps * np.eye(3)[m]) for m in range(3)], -1)
+    return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+
+
+def back_push(joints: np.ndarray, height: float, sdf: Sdf, seated: np.ndarray) -> np.ndarray:
+    """(T, 3) how far (m) to move the seated body forward, horizontally, so its lower back rests on
+    the backrest instead of inside it (the networks lean back into it: heldout_003's lower back went
+    2.7 cm in raw, 2.0 after the seat lift, session 11). Only where the deepest point's surface is
+    a wall (its normal mostly horizontal), `seated` of the way, eased like the seat lift (no pop).
+    After `seat_lift`, on the lifted pose."""
+    pts, radii, names = capsule_samples(joints, height)
+    i = names.index(BACK)
+    p, r = pts[:, i], radii[i]
+    push = np.zeros((len(joints), 3))
+    for _ in range(2):
+        moved = p + push[:, None]
+        depth = r - sdf(moved)                                     # (T, K)
+        k = depth.argmax(1)
+        grad = _normals(sdf, moved[np.arange(len(p)), k])
+        flat = np.linalg.norm(grad[:, :2], axis=-1)
+        wall = flat > 0.7
+        way = np.zeros_like(grad)
+        way[:, :2] = grad[:, :2] / np.maximum(flat, 1e-9)[:, None]
+        more = np.maximum(depth.max(1) - SEAT_TOLERANCE, 0.0) * wall * np.clip(seated, 0.0, 1.0)
+        push = push + way * more[:, None]
+    size = np.linalg.norm(push, axis=-1)
+    peak = float(size.max())
+    if peak < 1e-6:
+        return np.zeros((len(joints), 3))
+    way = _smooth(push, SMOOTH_FRAMES)
+    way /= np.maximum(np.linalg.norm(way, axis=-1, keepdims=True), 1e-12)
+    return way * (_ease(size / peak, SEAT_LIFT_FRAMES) * peak)[:, None]
 
 
 def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contacts: np.ndarray,
@@ -398,6 +441,8 @@ def lock_contacts(local_rot: np.ndarray, pelvis: np.ndarray, body: Body, contact
     if seated is not None and sdf is not None:
         lift = np.outer(seat_lift(joints, body.height, sdf, seated), [0.0, 0.0, 1.0])
         pelvis, joints = pelvis + lift, joints + lift[:, None]          # a raised pelvis raises every joint
+        push = back_push(joints, body.height, sdf, seated)
+        pelvis, joints = pelvis + push, joints + push[:, None]
     glob = glob.copy()
     targets = palm_targets(contacts, body.height, sdf)
     if (weights > 1e-4).any():

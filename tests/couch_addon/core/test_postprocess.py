@@ -414,6 +414,35 @@ def _lift_a_sunk_sitter(sunk: float, feet: np.ndarray | None = None
     return depth, locked, joints, pelvis
 
 
+@pytest.mark.parametrize("push", [True, False])
+def test_a_lower_back_inside_the_backrest_is_moved_out_of_it(monkeypatch, push: bool) -> None:
+    """Seated with the lower back 3 cm inside a backrest (a wall behind the sitter, facing -Y): the
+    body moves forward (only) until the lower back rests on it, eased; without the push
+    (`back_push` returning nothing) it stays 2.5 cm in."""
+    from couch_addon.core.metrics import capsule_samples
+
+    if not push:
+        monkeypatch.setattr(P, "back_push", lambda joints, *a: np.zeros((len(joints), 3)))
+    local, pelvis, joints = seated_clip()
+    pts, radii, names = capsule_samples(joints[:1], BODY.height)
+    i = names.index(P.BACK)
+    back = float((pts[0, i, :, 1] + radii[i]).max()) - 0.03          # the wall's front, 3 cm into the back
+    sdf = box_sdf(np.array([0.0, back + 0.1, 0.6]), np.array([0.4, 0.1, 0.6]))
+    seated = np.clip((np.arange(T) - 10) / 20.0, 0.0, 1.0)
+    _, locked = P.lock_contacts(local, pelvis, BODY, np.full((2, 3), np.nan), np.zeros((T, 2)),
+                                np.ones((T, 2), bool), sdf=sdf, seated=seated)
+    pts, _, _ = capsule_samples(locked, BODY.height)
+    depth = np.maximum(radii[i] - sdf(pts[:, i]), 0.0).max(-1)
+    if push:
+        assert depth[40:].max() < P.SEAT_TOLERANCE + 0.002
+        moved = locked[:, 0] - joints[:, 0]
+        assert np.all(moved[:, 1] <= 1e-9) and moved[:, 1].min() < -0.02   # forward, away from it
+        assert np.abs(moved[:, [0, 2]]).max() < 1e-9                    # and only forward
+        assert accelerations(locked[:, [J["Pelvis"]]], 30.0).max() < 10.0      # eased, no pop
+    else:
+        assert depth[40:].max() > 0.02
+
+
 @pytest.mark.parametrize("toe_rest", [True, False])
 def test_a_sitter_on_a_seat_too_high_for_its_legs_rests_on_its_toes(monkeypatch, toe_rest: bool) -> None:
     """Sunk 9 cm, the lifted sitter cannot keep its thighs on the seat and its pinned balls of the
