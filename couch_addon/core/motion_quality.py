@@ -176,7 +176,7 @@ def planted_feet(joints: np.ndarray, fps: float, height: float, floor_z: float =
     return low & (speed < PLANTED_MAX_SPEED)
 
 
-def _depths(joints: np.ndarray, height: float, sdf: Sdf, which: frozenset) -> np.ndarray:
+def capsule_depths(joints: np.ndarray, height: float, sdf: Sdf, which: frozenset) -> np.ndarray:
     """(T,) deepest point of the named capsules inside the chair (m, >= 0)."""
     pts, radii, names = capsule_samples(joints, height)
     ids = [i for i, n in enumerate(names) if n in which]
@@ -265,7 +265,7 @@ def measure_clip(joints: np.ndarray, fps: float, height: float, sdf: Sdf | Any |
 
     f = _as_sdf(sdf)
     if f is not None:
-        m["seat_sinking_cm"] = float(_depths(joints, height, f, SEAT_CAPSULES).max() * 100)
-        m["knee_foot_penetration_cm"] = float(_depths(joints, height, f, LEG_CAPSULES).max() * 100)
-        m["hand_penetration_cm"] = float(_depths(joints, height, f, HAND_CAPSULES).max() * 100)
+        m["seat_sinking_cm"] = float(capsule_depths(joints, height, f, SEAT_CAPSULES).max() * 100)
+        m["knee_foot_penetration_cm"] = float(capsule_depths(joints, height, f, LEG_CAPSULES).max() * 100)
+        m["hand_penetration_cm"] = float(capsule_depths(joints, height, f, HAND_CAPSULES).max() * 100)
     return m

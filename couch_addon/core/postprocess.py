@@ -21,7 +21,7 @@ import numpy as np
 from .ik import two_bone_ik
 from .labels import FOOT_HEIGHT_MARGIN
 from .metrics import Sdf, capsule_samples
-from .motion_quality import PLANTED_MAX_SPEED
+from .motion_quality import PLANTED_MAX_SPEED, capsule_depths
 from .skeleton import (
     CAPSULES,
     JOINT_INDEX,
@@ -508,10 +508,8 @@ THIGHS = (("L_Hip", "L_Knee"), ("R_Hip", "R_Knee"))
 
 
 def _thigh_depths(joints: np.ndarray, height: float, sdf: Sdf) -> np.ndarray:
-    """(T, 2) how deep each thigh capsule is inside the chair (m, >= 0)."""
-    pts, radii, names = capsule_samples(joints, height)
-    ids = [names.index(n) for n in THIGHS]
-    return np.maximum(radii[None, ids, None] - sdf(pts[:, ids]), 0.0).max(-1)
+    """(T, 2) how deep each thigh capsule is inside the chair (m, >= 0), as the motion report measures it."""
+    return np.stack([capsule_depths(joints, height, sdf, frozenset({n})) for n in THIGHS], 1)
 
 
 def _toe_rest(lifted: np.ndarray, pinned: np.ndarray, body: Body, sdf: Sdf, seated: np.ndarray) -> np.ndarray:
