@@ -275,6 +275,22 @@ def test_a_pin_covers_the_frames_its_foot_is_still_on_the_floor() -> None:
     assert np.allclose(targets[20:, 0, :2], joints[20, J["L_Foot"], :2])
 
 
+def test_a_pin_does_not_grow_into_frames_where_it_was_let_go() -> None:
+    """Frames `released` (a pin let go there because its shin went into the chair) stay free even
+    where the foot is on the floor; without `released` the pin covers them."""
+    joints = standing_clip()[2].copy()
+    contact = np.zeros((T, 2), bool)
+    contact[30:, 0] = True
+    contact[:, 1] = True
+    released = np.zeros((T, 2), bool)
+    released[20:30, 0] = True
+    floor = BODY.rest_joints[J["L_Foot"], 2]
+    _, grown = P.foot_targets(joints, contact, floor)
+    _, held = P.foot_targets(joints, contact, floor, released)
+    assert np.all(grown[:, 0] == 1.0)                                 # on the floor all along: one pin
+    assert held[20:30 - P.FOOT_BLEND, 0].max() == 0.0 and np.all(held[30:, 0] == 1.0)
+
+
 @pytest.mark.parametrize("step", [True, False])
 def test_a_foot_dragged_to_a_new_pin_takes_a_step(monkeypatch, step: bool) -> None:
     """Walking, the networks drag a foot 24 cm along the floor (0.5 cm up, 40 cm/s) with its contact
