@@ -249,20 +249,24 @@ def palm_targets(contacts: np.ndarray, height: float, sdf: Sdf | None = None) ->
     return c
 
 
+def _normals(sdf: Sdf, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
+    """(N, 3) unit outward normals of the distance field at `points` (N, 3), by central differences
+    (zero where the field is flat)."""
+    g = np.stack([(sdf(points + eps * np.eye(3)[k]) - sdf(points - eps * np.eye(3)[k])) / (2 * eps)
+                  for k in range(3)], -1)
+    return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-9)
+
+
 def push_out(points: np.ndarray, sdf: Sdf, radius: float, steps: int = 3) -> np.ndarray:
     """(N, 3) points moved out of the chair along the distance field's gradient until they are at
     least `radius` from its surface (points already that far stay where they are)."""
     p = np.asarray(points, float).copy()
-    e = 1e-3
     for _ in range(steps):
         d = sdf(p)
         bad = d < radius
         if not bad.any():
             break
-        q = p[bad]
-        grad = np.stack([(sdf(q + e * np.eye(3)[k]) - sdf(q - e * np.eye(3)[k])) / (2 * e) for k in range(3)], -1)
-        grad /= np.maximum(np.linalg.norm(grad, axis=-1, keepdims=True), 1e-9)
-        p[bad] = q + (radius - d[bad])[:, None] * grad
+        p[bad] = p[bad] + (radius - d[bad])[:, None] * _normals(sdf, p[bad])
     return p
 
 
@@ -387,12 +391,6 @@ def seat_lift(joints: np.ndarray, height: float, sdf: Sdf, seated: np.ndarray) -
 
 
 BACK = ("Pelvis", "Spine2")       # the lower back: the capsule a backrest can take in
-
-
-def _normals(sdf: Sdf, points: np.ndarray, eps: float = 1e-3) -> np.ndarray:
-    """(N, 3) unit outward normals of the distance field at `points` (N, 3), by central differences."""
-    g = np.stack([sdf(points + eps * np.eye(3)[m]) - sdf(points - eps * np.eye(3)[m]) for m in range(3)], -1)
-    return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
 
 
 def back_push(joints: np.ndarray, height: float, sdf: Sdf, seated: np.ndarray) -> np.ndarray:
@@ -676,10 +674,10 @@ def _step_between_pins(joints: np.ndarray, targets: np.ndarray, weights: np.ndar
     STEP_MIN_FRAMES, or a move under STEP_MIN_LENGTH, is bridged on the floor (a lift in one or two
     frames is a pop; a label dropping out is no step). A step that would pass closer than
     FEET_APART to the other foot (along the hips' `left`, both feet near the floor) arcs out round
-    it while it is lifted (without the arc, `_swing_apart` shifted the crossing steps, and the pins they landed on
-    with them, by up to 18 cm for their whole stretch, a seated foot included). Returns targets
-    (T, 2, 3) and weights (T, 2) with the steps' frames pinned to their path, and (T, 2) which
-    frames are steps."""
+    it while it is lifted (without the arc, `_swing_apart` shifted the crossing steps, and the pins
+    they landed on with them, by up to 18 cm for their whole stretch, a seated foot included).
+    Returns targets (T, 2, 3) and weights (T, 2) with the steps' frames pinned to their path, and
+    (T, 2) which frames are steps."""
     out_t, out_w = targets.copy(), weights.copy()
     stepping = np.zeros(weights.shape, bool)
     rise = np.zeros(weights.shape)                                # (T, 2) how far into its lift each step is

@@ -308,7 +308,7 @@ def test_a_foot_dragged_to_a_new_pin_takes_a_step(monkeypatch, step: bool) -> No
     joints[10:28, J["L_Foot"], 2] += 0.005
     contact = np.ones((T, 2), bool)
     targets, w = P.foot_targets(joints, contact, foot_z)
-    targets, w, stepping = P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+    targets, w, stepping = _step(joints, targets, w, foot_z)
     ball = joints[:, J["L_Foot"]] + w[:, 0, None] * (targets[:, 0] - joints[:, J["L_Foot"]])
     out = joints.copy()
     out[:, J["L_Foot"]] = ball
@@ -323,17 +323,29 @@ def test_a_foot_dragged_to_a_new_pin_takes_a_step(monkeypatch, step: bool) -> No
     assert np.allclose(ball[-5:, :2], joints[-1, J["L_Foot"], :2], atol=0.05)
 
 
-def test_a_step_keeps_a_higher_swing_of_the_networks() -> None:
-    """Where the networks lift the foot higher than the step would, the step keeps their height."""
+def _two_left_pins(move: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The standing clip with the left foot pinned on the floor before frame 24 and from frame 30,
+    `move` m forward (-Y) the second time, free in between: joints, targets, weights, foot height."""
     joints = standing_clip()[2].copy()
     foot_z = BODY.rest_joints[J["L_Foot"], 2]
     targets = joints[:, [J["L_Foot"], J["R_Foot"]]].copy()
     targets[..., 2] = foot_z
-    targets[30:, 0, 1] -= 0.2
+    targets[30:, 0, 1] -= move
     w = np.ones((T, 2))
     w[24:30, 0] = 0.0
+    return joints, targets, w, foot_z
+
+
+def _step(joints: np.ndarray, targets: np.ndarray, w: np.ndarray, foot_z: float
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+
+
+def test_a_step_keeps_a_higher_swing_of_the_networks() -> None:
+    """Where the networks lift the foot higher than the step would, the step keeps their height."""
+    joints, targets, w, foot_z = _two_left_pins(0.2)
     joints[27, J["L_Foot"], 2] = foot_z + 0.12
-    t, fw, stepping = P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+    t, fw, stepping = _step(joints, targets, w, foot_z)
     assert np.all(stepping[24:30, 0]) and np.all(fw[24:30, 0] == 1.0)
     assert t[27, 0, 2] == pytest.approx(foot_z + 0.12)
     assert np.all(t[24:30, 0, 2] >= foot_z + P.STEP_LIFT[0] * 0.3)
@@ -484,14 +496,8 @@ def test_a_contact_label_dropping_out_is_no_step(monkeypatch, min_length: bool) 
     the foot is bridged on the floor, no hop on the spot (with STEP_MIN_LENGTH 0 it hops 3 cm)."""
     if not min_length:
         monkeypatch.setattr(P, "STEP_MIN_LENGTH", 0.0)
-    joints = standing_clip()[2].copy()
-    foot_z = BODY.rest_joints[J["L_Foot"], 2]
-    targets = joints[:, [J["L_Foot"], J["R_Foot"]]].copy()
-    targets[..., 2] = foot_z
-    targets[30:, 0, 1] -= 0.005
-    w = np.ones((T, 2))
-    w[24:30, 0] = 0.0
-    t, fw, stepping = P._step_between_pins(joints, targets, w, np.tile([1.0, 0.0, 0.0], (T, 1)), foot_z)
+    joints, targets, w, foot_z = _two_left_pins(0.005)
+    t, fw, stepping = _step(joints, targets, w, foot_z)
     assert np.all(stepping[24:30, 0])
     assert np.allclose(t[:, 0, 2], foot_z) if min_length else t[:, 0, 2].max() > foot_z + 0.02
 
